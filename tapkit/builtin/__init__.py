@@ -1,0 +1,1 @@
+"""Weight-free components that ship with tapkit, registered through the plugin hooks."""

@@ -1,0 +1,33 @@
+"""tapkit's built-in components, registered through the same hook as any plugin."""
+
+from __future__ import annotations
+
+from tapkit.builtin import config as c
+from tapkit.hookspecs import hookimpl
+from tapkit.models import config as m
+
+
+@hookimpl
+def tapkit_register_components(registry) -> None:
+    add = registry.add
+    add("flow", "dis", c.DISConfig, "tapkit.builtin.flow_opencv.DISFlow",
+        "OpenCV DIS optical flow (weight-free, default offline supervisor)")
+    add("flow", "farneback", c.FarnebackConfig, "tapkit.builtin.flow_opencv.FarnebackFlow",
+        "OpenCV Farneback optical flow (weight-free; small motion only)")
+    add("matcher", "sift", c.SIFTConfig, "tapkit.builtin.match_sift.SIFTMatcher",
+        "OpenCV SIFT, mutual NN + ratio test + local motion consistency")
+    add("matcher", "none", c.NoMatcherConfig, None, "no long-range matches")
+    add("mask", "files", c.FileMasksConfig, "tapkit.builtin.mask_files.FileMasks",
+        "tool masks from a mask folder or the dataset's masks")
+    add("mask", "color", c.ColorMasksConfig, "tapkit.builtin.mask_color.ColorMasks",
+        "classical colour/saturation instrument segmenter")
+    add("mask", "none", c.NoMasksConfig, None, "no tool masks")
+    add("deformation", "realnvp", m.RealNVPConfig, "tapkit.models.realnvp.RealNVPDeformation",
+        "OmniMotion's Real-NVP bijections + canonical GaborNet field")
+    add("rigidity", "kmeans_arap", m.KMeansARAPConfig, "tapkit.models.rigidity.KMeansARAP",
+        "as-rigid-as-possible over K-means motion clusters (torch, batched)")
+    add("rigidity", "none", c.NoRigidityConfig, None, "no rigidity prior")
+    add("tracker", "flow_chain", c.FlowChainConfig, "tapkit.trackers.flow_chain.FlowChainTracker",
+        "chained optical flow with a forward-backward occlusion test")
+    add("tracker", "tto", c.TTOConfig, "tapkit.engine.tracker.TTOTracker",
+        "test-time optimisation of a quasi-3-D canonical volume (OmniMotion, SurgMotion)")

@@ -1,0 +1,1 @@
+"""Neural components: the Real-NVP deformation model, the canonical field, rigidity priors."""

@@ -1,0 +1,190 @@
+"""The component registry: (kind, name) -> config dataclass + dotted target.
+
+Plugins fill it through the ``tapkit_register_components`` hook (:mod:`tapkit.hookspecs`);
+the engine builds components from it (:func:`Registry.build`), which is the one place a
+component class is imported and instantiated. A config node names its component with a
+``name`` field; its other fields are validated against the component's dataclass.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib
+from dataclasses import dataclass
+from typing import Any
+
+from omegaconf import DictConfig, OmegaConf
+
+from tapkit.errors import ConfigError
+
+#: The component kinds, with what each one does.
+KINDS: dict[str, str] = {
+    "flow": "optical-flow supervisor between frame pairs",
+    "matcher": "long-range matcher between distant frames",
+    "mask": "instrument (tool) mask provider",
+    "deformation": "deformation model: frame <-> canonical bijection and canonical field",
+    "rigidity": "rigidity prior on lifted 3-D tool points",
+    "tracker": "a complete tracking method (test-time optimisation or a direct tracker)",
+}
+
+
+@dataclass(frozen=True)
+class ComponentSpec:
+    """One registered component.
+
+    Attributes:
+        kind: one of :data:`KINDS`.
+        name: the option name (``flow=<name>``).
+        config: the config dataclass; its defaults are the component's defaults.
+        target: dotted path of the class (or factory) called as ``target(config)``; ``None``
+            for the ``none`` option of an optional kind, which builds to ``None``.
+        plugin: the name of the plugin that registered it.
+        description: one line for listings.
+    """
+
+    kind: str
+    name: str
+    config: type
+    target: str | None
+    plugin: str
+    description: str = ""
+
+
+class Registry:
+    """kind -> name -> :class:`ComponentSpec`."""
+
+    def __init__(self) -> None:
+        self._specs: dict[str, dict[str, ComponentSpec]] = {kind: {} for kind in KINDS}
+        self._current_plugin = "?"
+
+    # Registration -------------------------------------------------------------------------
+
+    def add(
+        self,
+        kind: str,
+        name: str,
+        config: type,
+        target: str | None,
+        description: str = "",
+    ) -> None:
+        """Register a component; called from ``tapkit_register_components`` hooks.
+
+        Raises:
+            ConfigError: unknown kind, a config that is not a dataclass, or a name already
+                taken (naming both plugins).
+        """
+        if kind not in KINDS:
+            raise ConfigError(
+                f"plugin {self._current_plugin!r} registers component {name!r} of unknown "
+                f"kind {kind!r}",
+                hint=f"the kinds are: {', '.join(KINDS)}",
+            )
+        if not dataclasses.is_dataclass(config):
+            raise ConfigError(
+                f"plugin {self._current_plugin!r}: the config of {kind}={name} must be a "
+                f"dataclass, got {config!r}"
+            )
+        existing = self._specs[kind].get(name)
+        if existing is not None:
+            raise ConfigError(
+                f"component {kind}={name} is registered twice: by plugin {existing.plugin!r} "
+                f"and by plugin {self._current_plugin!r}",
+                hint="uninstall one of the two plugins, or rename one component",
+            )
+        self._specs[kind][name] = ComponentSpec(
+            kind, name, config, target, self._current_plugin, description
+        )
+
+    # Lookup -------------------------------------------------------------------------------
+
+    def names(self, kind: str) -> list[str]:
+        """The registered names of a kind, sorted."""
+        self._check_kind(kind)
+        return sorted(self._specs[kind])
+
+    def get(self, kind: str, name: str) -> ComponentSpec:
+        """The spec of ``kind=name``.
+
+        Raises:
+            ConfigError: the name is unknown; the message lists the available ones.
+        """
+        self._check_kind(kind)
+        try:
+            return self._specs[kind][name]
+        except KeyError:
+            available = ", ".join(self.names(kind)) or "(none)"
+            raise ConfigError(
+                f"unknown {kind} component {name!r}",
+                hint=f"available {kind} components: {available}; "
+                "`python -m tapkit plugins` lists them with their plugins",
+            ) from None
+
+    def specs(self) -> list[ComponentSpec]:
+        return [spec for kind in KINDS for spec in self._specs[kind].values()]
+
+    def _check_kind(self, kind: str) -> None:
+        if kind not in KINDS:
+            raise ConfigError(f"unknown component kind {kind!r}", hint=f"kinds: {', '.join(KINDS)}")
+
+    # Building -----------------------------------------------------------------------------
+
+    def config_of(self, kind: str, node: Any) -> Any:
+        """Validate a config node (dict, DictConfig or dataclass) into its dataclass.
+
+        The node's ``name`` selects the component. Unknown fields and wrong types are
+        reported with the component and field named.
+        """
+        if dataclasses.is_dataclass(node) and not isinstance(node, type):
+            return node
+        if isinstance(node, DictConfig):
+            node = OmegaConf.to_container(node, resolve=True)
+        if not isinstance(node, dict) or "name" not in node:
+            raise ConfigError(f"the {kind} config must be a mapping with a 'name' field, got {node!r}")
+        node = dict(node)
+        if "_target_" in node:
+            node.pop("_target_")
+            raise ConfigError(
+                f"{kind}._target_ is set: tapkit builds only registered components",
+                hint=f"register your class as a {kind} component in a plugin (docs/plugins.md)",
+            )
+        spec = self.get(kind, node["name"])
+        fields = {f.name for f in dataclasses.fields(spec.config)}
+        unknown = sorted(set(node) - fields)
+        if unknown:
+            raise ConfigError(
+                f"{kind}={spec.name} has no option(s) {', '.join(unknown)}",
+                hint=f"its options are: {', '.join(sorted(fields))}",
+            )
+        try:
+            merged = OmegaConf.merge(OmegaConf.structured(spec.config), node)
+            return OmegaConf.to_object(merged)
+        except Exception as exc:  # omegaconf's validation errors
+            raise ConfigError(f"bad value in the {kind}={spec.name} config: {exc}") from None
+
+    def build(self, kind: str, node: Any, **kwargs: Any) -> Any:
+        """Instantiate the component a config node names; ``None`` for a ``none`` option.
+
+        Args:
+            kind: the component kind.
+            node: the config node (its ``name`` selects the component).
+            **kwargs: run-time arguments the kind's constructor takes besides its config
+                (e.g. ``num_frames`` for a deformation model).
+        """
+        config = self.config_of(kind, node)
+        spec = self.get(kind, config.name)
+        if spec.target is None:
+            return None
+        return resolve_target(spec.target)(config, **kwargs)
+
+
+def resolve_target(dotted: str) -> Any:
+    """Import ``package.module.Attribute`` and return the attribute."""
+    module_name, _, attr = dotted.rpartition(".")
+    try:
+        module = importlib.import_module(module_name)
+        return getattr(module, attr)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(
+            f"cannot import component class {dotted!r}: {exc}",
+            hint="is the plugin that provides it installed in this environment?",
+        ) from exc

@@ -1,0 +1,32 @@
+"""Contract test suites that every component subclasses (first-party and third-party).
+
+Subclass the suite of your component's kind in a test module and implement
+``make_component``; pytest collects the inherited tests::
+
+    from tapkit.testing import MatcherContract
+
+    class TestMyMatcher(MatcherContract):
+        def make_component(self):
+            return MyMatcher(MyMatcherConfig())
+
+The suites check the contract of :mod:`tapkit.components` (types, shapes, dtypes, devices,
+determinism, empty inputs), not accuracy: accuracy tests belong to each component.
+"""
+
+from tapkit.testing.contracts import (
+    DeformationContract,
+    FlowContract,
+    MaskContract,
+    MatcherContract,
+    RigidityContract,
+)
+from tapkit.testing.images import textured_pair
+
+__all__ = [
+    "DeformationContract",
+    "FlowContract",
+    "MaskContract",
+    "MatcherContract",
+    "RigidityContract",
+    "textured_pair",
+]

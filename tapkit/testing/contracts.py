@@ -1,0 +1,208 @@
+"""The contract suite of each component kind."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from tapkit.testing.images import textured_pair
+from tapkit.types import Clip, Matches
+
+
+class _Contract:
+    """Base: subclasses implement :meth:`make_component`."""
+
+    def make_component(self) -> Any:  # pragma: no cover - abstract
+        raise NotImplementedError("implement make_component() in your test class")
+
+
+class FlowContract(_Contract):
+    """Contract of kind ``flow``: batched uint8 [B,H,W,3] pairs in, float32 [B,H,W,2] out."""
+
+    def _pair(self, batch: int = 2):
+        import torch
+
+        a, b, _ = textured_pair()
+        images_i = torch.from_numpy(np.stack([a] * batch))
+        images_j = torch.from_numpy(np.stack([b] * batch))
+        return images_i, images_j
+
+    def test_shape_dtype_device(self) -> None:
+        import torch
+
+        flow = self.make_component()
+        images_i, images_j = self._pair(2)
+        out = flow(images_i, images_j)
+        assert isinstance(out, torch.Tensor)
+        assert out.shape == (2, 64, 80, 2)
+        assert out.dtype == torch.float32
+        assert out.device.type == flow.device.type
+        assert torch.isfinite(out).all()
+
+    def test_batch_equals_single(self) -> None:
+        import torch
+
+        flow = self.make_component()
+        images_i, images_j = self._pair(2)
+        batched = flow(images_i, images_j)
+        single = flow(images_i[:1], images_j[:1])
+        torch.testing.assert_close(batched[:1], single, atol=1e-3, rtol=1e-3)
+
+    def test_odd_size(self) -> None:
+        import torch
+
+        flow = self.make_component()
+        a, b, _ = textured_pair(height=61, width=77)
+        out = flow(torch.from_numpy(a[None]), torch.from_numpy(b[None]))
+        assert out.shape == (1, 61, 77, 2)
+
+    def test_describe(self) -> None:
+        info = self.make_component().describe()
+        assert isinstance(info, dict) and info.get("name")
+
+
+class MatcherContract(_Contract):
+    """Contract of kind ``matcher``: two uint8 frames in, :class:`Matches` out (maybe empty)."""
+
+    def test_types_and_bounds(self) -> None:
+        matcher = self.make_component()
+        a, b, _ = textured_pair(height=96, width=128)
+        matches = matcher(a, b)
+        assert isinstance(matches, Matches)
+        assert matches.xy_i.dtype == np.float32 and matches.xy_i.shape[1:] == (2,)
+        assert len(matches.xy_i) == len(matches.xy_j) == len(matches.score)
+        if len(matches):
+            assert (matches.score >= 0).all() and (matches.score <= 1).all()
+            for xy in (matches.xy_i, matches.xy_j):
+                assert (xy[:, 0] >= -0.5).all() and (xy[:, 0] <= 128 - 0.5).all()
+                assert (xy[:, 1] >= -0.5).all() and (xy[:, 1] <= 96 - 0.5).all()
+
+    def test_featureless_frames_do_not_fail(self) -> None:
+        matcher = self.make_component()
+        flat = np.full((64, 80, 3), 128, np.uint8)
+        matches = matcher(flat, flat)
+        assert isinstance(matches, Matches)
+        assert len(matches) <= 64 * 80
+
+    def test_describe(self) -> None:
+        info = self.make_component().describe()
+        assert isinstance(info, dict) and info.get("name")
+
+
+class MaskContract(_Contract):
+    """Contract of kind ``mask``: a clip in, bool [T,H,W] out."""
+
+    def make_clip(self) -> Clip:
+        """A small clip; override to give masks or content the provider needs."""
+        rng = np.random.default_rng(0)
+        frames = rng.integers(0, 255, (3, 48, 64, 3), dtype=np.uint8)
+        masks = np.zeros((3, 48, 64), bool)
+        masks[:, 10:30, 20:40] = True
+        return Clip(name="contract", frames=frames, masks=masks)
+
+    def test_shape_dtype(self) -> None:
+        clip = self.make_clip()
+        masks = self.make_component()(clip)
+        assert isinstance(masks, np.ndarray)
+        assert masks.dtype == bool
+        assert masks.shape == clip.frames.shape[:3]
+
+    def test_describe(self) -> None:
+        info = self.make_component().describe()
+        assert isinstance(info, dict) and info.get("name")
+
+
+class DeformationContract(_Contract):
+    """Contract of kind ``deformation``: an exact bijection and a bounded field.
+
+    ``make_component`` must return a model built for :attr:`num_frames` frames.
+    """
+
+    num_frames = 5
+    tolerance = 1e-5
+
+    def _points(self):
+        import torch
+
+        generator = torch.Generator().manual_seed(0)
+        x = torch.rand(2, 50, 3, generator=generator) * 2 - 1
+        x[..., 2] = (x[..., 2] + 1)  # depth in [0, 2]
+        frames = torch.tensor([0, self.num_frames - 1])
+        return x, frames
+
+    def test_round_trip(self) -> None:
+        import torch
+
+        model = self.make_component().double()
+        x, frames = self._points()
+        x = x.double()
+        with torch.no_grad():
+            back = model.from_canonical(model.to_canonical(x, frames), frames)
+        assert (back - x).abs().max().item() < self.tolerance
+
+    def test_field_ranges(self) -> None:
+        import torch
+
+        model = self.make_component()
+        x, _ = self._points()
+        rgb, sigma = model.canonical_field(x)
+        assert rgb.shape == x.shape and sigma.shape == x.shape[:-1]
+        assert (rgb >= 0).all() and (rgb <= 1).all() and (sigma >= 0).all()
+        assert torch.isfinite(rgb).all()
+
+    def test_gradients_reach_parameters(self) -> None:
+        model = self.make_component()
+        x, frames = self._points()
+        out = model.from_canonical(model.to_canonical(x, frames), frames.flip(0))
+        rgb, sigma = model.canonical_field(model.to_canonical(x, frames))
+        (out.sum() + rgb.sum() + sigma.sum()).backward()
+        grads = [p.grad for p in model.parameters() if p.requires_grad]
+        assert any(g is not None and g.abs().sum() > 0 for g in grads)
+
+
+class RigidityContract(_Contract):
+    """Contract of kind ``rigidity``: zero for rigid motion, positive and differentiable
+    otherwise."""
+
+    def _points(self, rigid: bool):
+        import torch
+
+        generator = torch.Generator().manual_seed(0)
+        x_i = torch.rand(2, 40, 3, generator=generator)
+        angle = torch.tensor(0.3)
+        rotation = torch.tensor(
+            [[angle.cos(), -angle.sin(), 0.0], [angle.sin(), angle.cos(), 0.0], [0.0, 0.0, 1.0]]
+        )
+        x_j = x_i @ rotation.T + 0.1
+        if not rigid:
+            x_j = x_j + 0.2 * torch.rand(2, 40, 3, generator=generator)
+        tool = torch.ones(2, 40, dtype=torch.bool)
+        return x_i, x_j, tool
+
+    def test_scalar_and_nonnegative(self) -> None:
+        prior = self.make_component()
+        x_i, x_j, tool = self._points(rigid=False)
+        loss = prior(x_i, x_j, tool)
+        assert loss.ndim == 0 and loss.item() >= 0
+
+    def test_translation_costs_nothing(self) -> None:
+        prior = self.make_component()
+        x_i, _, tool = self._points(rigid=True)
+        loss = prior(x_i, x_i + 0.25, tool)
+        assert abs(loss.item()) < 1e-5
+
+    def test_no_tool_points_is_zero_not_nan(self) -> None:
+        prior = self.make_component()
+        x_i, x_j, tool = self._points(rigid=False)
+        loss = prior(x_i, x_j, tool & False)
+        assert loss.ndim == 0 and loss.item() == 0.0
+
+    def test_gradient_when_differentiable(self) -> None:
+        prior = self.make_component()
+        if not prior.describe().get("differentiable", True):
+            return
+        x_i, x_j, tool = self._points(rigid=False)
+        x_j.requires_grad_(True)
+        prior(x_i, x_j, tool).backward()
+        assert x_j.grad is not None and x_j.grad.abs().sum() > 0

@@ -1,0 +1,30 @@
+"""Small test images with a known motion, for contract suites."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def textured_pair(
+    height: int = 64, width: int = 80, shift: tuple[float, float] = (3.0, 2.0), seed: int = 0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two RGB frames of a smooth random texture, the second translated by ``shift``.
+
+    Returns:
+        image_i uint8 [H, W, 3], image_j uint8 [H, W, 3], and the true flow float32 [H, W, 2]
+        (constant ``shift`` = (dx, dy)).
+    """
+    import cv2
+
+    rng = np.random.default_rng(seed)
+    pad = 16
+    big = rng.random((height + 2 * pad, width + 2 * pad, 3)).astype(np.float32)
+    big = cv2.GaussianBlur(big, (0, 0), 2.0)
+    big = (big - big.min()) / (big.max() - big.min() + 1e-9)
+    ys, xs = np.mgrid[0:height, 0:width].astype(np.float32)
+    image_i = cv2.remap(big, xs + pad, ys + pad, cv2.INTER_LINEAR)
+    image_j = cv2.remap(big, xs + pad - shift[0], ys + pad - shift[1], cv2.INTER_LINEAR)
+    flow = np.empty((height, width, 2), np.float32)
+    flow[..., 0], flow[..., 1] = shift
+    to_u8 = lambda a: np.clip(a * 255 + 0.5, 0, 255).astype(np.uint8)  # noqa: E731
+    return to_u8(image_i), to_u8(image_j), flow
