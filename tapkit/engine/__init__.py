@@ -1,0 +1,1 @@
+"""Test-time optimisation: the Lightning module and data module, losses, rendering, inference."""

@@ -1,0 +1,85 @@
+"""The ``train``, ``loss`` and ``render`` config nodes of test-time optimisation.
+
+Loss schedules are given as fractions of ``train.steps``, so that a preset with fewer steps
+reaches every term (the reference's absolute step numbers are these fractions of 100k:
+``preset=paper`` reproduces them exactly).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+
+@dataclass
+class Ramp:
+    """A loss weight over training: 0 before ``start``, then linear to ``value`` at ``end``
+    (a step function when ``end <= start``), constant after. Fractions of ``train.steps``.
+
+    The reference's ``weight_scheduler(step, s0, slope, lo, hi)`` is ``Ramp(value=hi,
+    start=s0/steps, end=(s0 + hi/slope)/steps)``.
+    """
+
+    value: float = 1.0  # the weight once ramped up
+    start: float = 0.0  # fraction of train.steps where it starts (weight 0 before)
+    end: float = 0.0  # fraction of train.steps where it reaches value
+
+
+@dataclass
+class RenderConfig:
+    """Rays, compositing and correspondences (REFERENCE.md section 2.4)."""
+
+    samples_per_ray: int = 32  # K: depth samples per ray
+    min_depth: float = 0.0  # near end of the orthographic depth range
+    max_depth: float = 2.0  # far end
+    stratified: bool = True  # jitter training samples within their bins (inference: fixed)
+    alpha_uses_interval: bool = False  # alpha = 1 - exp(-sigma * delta) (reference: no delta)
+    renormalize: bool = False  # divide composited points by the sum of weights (reference: no)
+    max_weight_inference: bool = True  # inference takes the max-weight sample (reference)
+    occlusion_epsilon: float = 0.06875  # depth margin of the occlusion test, 1.1 * range / 32
+
+
+@dataclass
+class LossConfig:
+    """Every loss term's weight and schedule, and the switches that reproduce the reference."""
+
+    flow: float = 1.0  # flow L1 (pixels), constant
+    flow_grad: Ramp = field(default_factory=lambda: Ramp(0.1, 0.0, 0.5))  # flow "gradient"
+    photometric: Ramp = field(default_factory=lambda: Ramp(10.0, 0.0, 0.5))  # rgb + rgb grad
+    depth_range: float = 10.0  # keep mapped samples inside [min_depth, max_depth]
+    distortion: Ramp = field(default_factory=lambda: Ramp(10.0, 0.4, 0.6))  # mip-NeRF 360
+    scene_flow: float = 20.0  # scene-flow smoothness (reference sets 20)
+    scene_flow_points: int = 64  # points per pair the smoothness term uses (N/4)
+    sphere: float = 0.0  # canonical-sphere prior (reference: computed, weight 0)
+    mask: Ramp = field(default_factory=lambda: Ramp(0.0, 0.2, 0.2))  # tool-mask loss
+    rigidity: Ramp = field(default_factory=lambda: Ramp(0.0, 0.2, 0.2))  # rigidity prior
+    long_term: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0.0))  # long-range matches
+    match_fraction: float = 0.25  # share of each pair's points taken from matches (SM: 64/256)
+    flow_validity: str = "and"  # "and": loader validity AND in range; "or": the reference bug
+    mask_loss: str = "distance"  # "distance": signed-distance field, symmetric; "reference"
+    drop_max: bool = True  # robust L1 drops the largest residual (reference quantile=1)
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation and sampling (REFERENCE.md section 4)."""
+
+    steps: int = 100_000  # optimisation steps
+    pairs_per_step: int = 8  # B: frame pairs per step
+    points_per_pair: int = 256  # N: points per pair (flow + match points)
+    lr_code: float = 1e-3  # Adam learning rate of the per-frame latent-code network
+    lr_deform: float = 1e-4  # ... of the bijections
+    lr_field: float = 3e-4  # ... of the canonical colour/density field
+    lr_decay: float = 0.5  # StepLR factor
+    lr_decay_every: float = 0.2  # fraction of steps between decays (reference 20k of 100k)
+    start_interval: int = 20  # the pair-interval curriculum starts at this max |i - j|
+    interval_growth: float = 2e-5  # ... and grows by this per step (reference 1/2000)
+    adjacent_share: float = 0.5  # weight given to each adjacent frame before renormalising
+    count_map_sampling: bool = True  # favour pixels with few valid correspondences
+    grad_clip: float = 0.0  # global-norm gradient clipping (0 = off)
+    precision: str = "32-true"  # Lightning precision: "32-true" or "bf16-mixed"
+    tf32: bool = True  # allow TF32 matmuls on CUDA (the reference's torch 1.10 did)
+    nan_policy: str = "skip"  # "skip" the step and log it, or "stop" with a clear error
+    checkpoint_every: int = 1000  # steps between checkpoints (resume source)
+    log_every: int = 50  # steps between logged scalars
+    seed: int = 1234  # the run's seed
+    num_workers: int = 0  # DataLoader workers (the sampler is cheap: 0 keeps it in-process)
