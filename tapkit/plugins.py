@@ -130,14 +130,16 @@ def create_host(
         host.plugins.append(PluginInfo(name, module_name, version, source))
         loaded.append((name, module))
 
-    try:
-        manager.check_pending()
-    except pluggy.PluginValidationError as exc:
-        bad = exc.plugin
-        name = manager.get_name(bad) or str(bad)
-        manager.unregister(bad)
-        host.plugins = [p for p in host.plugins if p.name != name]
-        host.failures.append(PluginFailure(name, name, "hook", _describe(exc)))
+    while True:  # a misspelt hook name is an error of that plugin alone
+        try:
+            manager.check_pending()
+            break
+        except pluggy.PluginValidationError as exc:
+            bad = exc.plugin
+            name = manager.get_name(bad) or str(bad)
+            manager.unregister(bad)
+            host.plugins = [p for p in host.plugins if p.name != name]
+            host.failures.append(PluginFailure(name, name, "hook", _describe(exc)))
 
     # Register plugin by plugin, so a failure is attributed and isolated.
     for name, module in loaded:

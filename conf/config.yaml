@@ -1,0 +1,35 @@
+# tapkit's primary config. Choose a method and run it on the embedded synthetic demo:
+#   python -m tapkit +method=surgmotion        (or omnimotion, flow_chain)
+# on your own video:
+#   python -m tapkit +method=flow_chain data=video data.path=clip.mp4 [data.queries=q.npy]
+# Component choices are groups: flow=dis matcher=sift mask=files rigidity=none ...
+defaults:
+  - tapkit_schema
+  - _self_
+  - data: demo
+  - flow: dis
+  - matcher: sift
+  - mask: files
+  - deformation: realnvp
+  - rigidity: kmeans_arap
+  - tracker: ???     # set by +method=<name>
+  - preset: fast
+  - trainer: cpu
+  - override hydra/job_logging: tapkit
+  - override hydra/hydra_logging: tapkit
+
+seed: 0                 # seeds numpy and torch for preprocessing sampling and training
+device: auto            # auto (CUDA when present), cpu, cuda, cuda:1
+debug: false            # show Python tracebacks for tapkit errors
+progress: true          # progress bars (off when not a terminal)
+cache_dir: ${oc.env:TAPKIT_CACHE,'~/.cache/tapkit'}   # preprocessing cache and demo data
+allow_custom_targets: false   # allow `<kind>._target_=pkg.Class` outside the registry
+
+hydra:
+  run:
+    dir: outputs/${hydra:runtime.choices.method}/${hydra:runtime.choices.data}/${now:%Y-%m-%d_%H-%M-%S}
+  sweep:
+    dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
+    subdir: ${hydra.job.num}
+  job:
+    chdir: false

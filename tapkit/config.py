@@ -1,0 +1,68 @@
+"""Hydra configuration: the schema of the top-level nodes and the component options.
+
+Every registered component appears as an option of its group (``flow=dis``,
+``matcher=loftr``...), stored in Hydra's ConfigStore from its config dataclass, so the
+dataclass is the single source of its options and an installed plugin's components show up
+with no YAML of their own. The YAML tree in ``conf/`` holds what is not a component: the
+primary config, methods, data sources, presets, trainers, experiments and Hydra settings.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from hydra.core.config_store import ConfigStore
+
+from tapkit.engine.config import LossConfig, RenderConfig, TrainConfig
+from tapkit.plugins import PluginHost
+
+
+@dataclass
+class EvalConfig:
+    """How tracks are scored against ground truth (tapkit.eval.protocol)."""
+
+    protocol: str = "tapvid_first"  # "tapvid_first" (official TAP-Vid) or "surgmotion_paper"
+    oob_rule: str = "fixed"  # paper protocol only: "fixed" or "reference" (its buggy OOB test)
+    temporal_coherence: bool = True  # also report OmniMotion's temporal coherence
+
+
+@dataclass
+class OutputConfig:
+    """What a run writes besides tracks.npz and metrics.json."""
+
+    overlay: bool = True  # overlay.mp4: tracks, trails, occluded points as "+"
+    trail: int = 10  # trail length in frames
+    contact_sheet: bool = False  # sheet.png: a few frames with tracks
+    dense_grid: int = 0  # > 0: also export dense tracks of a grid with this step (pixels)
+
+
+def _preprocess_schema() -> type:
+    from tapkit.preprocess.config import PreprocessConfig
+
+    return PreprocessConfig
+
+
+def register_configs(host: PluginHost, store: ConfigStore | None = None) -> None:
+    """Put the schema and every registered component into Hydra's ConfigStore."""
+    store = store or ConfigStore.instance()
+
+    @dataclass
+    class Schema:
+        train: TrainConfig = field(default_factory=TrainConfig)
+        loss: LossConfig = field(default_factory=LossConfig)
+        render: RenderConfig = field(default_factory=RenderConfig)
+        preprocess: _preprocess_schema() = field(  # type: ignore[valid-type]
+            default_factory=_preprocess_schema()
+        )
+        eval: EvalConfig = field(default_factory=EvalConfig)
+        output: OutputConfig = field(default_factory=OutputConfig)
+
+    store.store(name="tapkit_schema", node=Schema)
+    for spec in host.registry.specs():
+        store.store(group=spec.kind, name=spec.name, node=spec.config, provider=spec.plugin)
+
+
+def conf_dir() -> Path:
+    """The primary config folder (``conf/``, shipped inside the package as tapkit/conf)."""
+    return Path(__file__).resolve().parent / "conf"

@@ -1,0 +1,209 @@
+"""The run contract: what ``python -m tapkit`` does with a composed config.
+
+1. read the clip (``data``) and choose the queries (a file, the annotation, or a grid);
+2. resize to the working resolution if one is set;
+3. track with the method's tracker (:mod:`tapkit.run`);
+4. map the tracks back to input-frame pixels and write ``tracks.npz``;
+5. score against the ground truth, if any, into ``metrics.json`` (per group, the protocol,
+   the components that actually ran, wall time per stage) and print a short table;
+6. draw ``overlay.mp4``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from tapkit.plugins import PluginHost
+from tapkit.run import RunContext, resolve_device, track
+from tapkit.types import Clip, Queries, Tracks
+
+log = logging.getLogger(__name__)
+
+#: The metrics printed in the closing table (all are in metrics.json).
+TABLE_METRICS = ("average_jaccard", "average_pts_within_thresh", "occlusion_accuracy")
+
+
+def run_dir_of(cfg: DictConfig) -> Path:
+    """Hydra's output dir for this job (the current dir outside Hydra)."""
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        return Path(HydraConfig.get().runtime.output_dir)
+    except (ValueError, ImportError):
+        return Path.cwd()
+
+
+def seed_everything(seed: int) -> None:
+    import random
+
+    import torch
+
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def choose_queries(clip: Clip, data_cfg: DictConfig) -> Queries:
+    """The clip's own queries (a query file), else the annotation's, else a regular grid."""
+    if clip.queries is not None:
+        return clip.queries
+    if clip.truth is not None:
+        return clip.truth.queries
+    from tapkit.data.queries import grid_queries
+
+    step = int(data_cfg.get("grid_step", 16) or 16)
+    return grid_queries(clip, step=step)
+
+
+def run_pipeline(cfg: DictConfig, host: PluginHost, run_dir: Path | None = None) -> float | None:
+    """Run one job. Returns the tools AJ (or all-points AJ) when ground truth exists, so
+    Hydra sweepers can optimise it; else None."""
+    from tapkit.data import WorkingResolution, load_clip, write_json, write_tracks
+
+    started = time.perf_counter()
+    run_dir = Path(run_dir) if run_dir is not None else run_dir_of(cfg)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cache_dir = Path(str(cfg.cache_dir)).expanduser()
+    seed_everything(int(cfg.seed))
+    device = resolve_device(str(cfg.device))
+
+    timer_stages: dict[str, float] = {}
+    t0 = time.perf_counter()
+    clip = load_clip(cfg.data, cache_dir)
+    queries = choose_queries(clip, cfg.data)
+    timer_stages["load"] = time.perf_counter() - t0
+    log.info(
+        "clip %s: %d frames of %dx%d, %d queries (%s)",
+        clip.name, clip.num_frames, clip.width, clip.height, len(queries), clip.source,
+    )
+
+    resolution = WorkingResolution.from_config(cfg.data.get("resolution"), clip)
+    work_clip = resolution.resize_clip(clip)
+    work_queries = resolution.queries_to_work(queries)
+
+    context = RunContext(
+        cfg=cfg, clip=work_clip, registry=host.registry, run_dir=run_dir,
+        cache_dir=cache_dir / "preprocess", device=device,
+    )
+    context.timer.seconds.update(timer_stages)
+    work_tracks = track(context, work_queries)
+    tracks = resolution.tracks_to_input(work_tracks)
+
+    write_tracks(run_dir / "tracks.npz", tracks, queries)
+    outputs: dict[str, Any] = {"tracks": "tracks.npz"}
+
+    if cfg.output.overlay:
+        with context.timer.stage("overlay"):
+            outputs["overlay"] = _write_overlay(run_dir, clip, tracks, queries, cfg)
+
+    metrics: dict[str, Any] = {
+        "sequence": clip.name,
+        "source": clip.source,
+        "method": _method_name(cfg),
+        "frames": clip.num_frames,
+        "frame_size": [clip.width, clip.height],
+        "working_size": [work_clip.width, work_clip.height],
+        "queries": len(queries),
+        "device": device,
+        "components": context.components.ran,
+        "substitutions": context.components.substitutions(),
+        "outputs": outputs,
+    }
+    result = None
+    if clip.truth is not None:
+        with context.timer.stage("eval"):
+            scores = _score(clip, tracks, cfg)
+        metrics.update(scores)
+        tools = scores.get("tools") or {}
+        everything = scores.get("all") or {}
+        result = tools.get("average_jaccard", everything.get("average_jaccard"))
+    context.timer.seconds["total"] = time.perf_counter() - started
+    metrics["timing"] = {k: round(v, 3) for k, v in context.timer.seconds.items()}
+    write_json(run_dir / "metrics.json", metrics)
+    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=False)
+
+    print(format_summary(metrics, run_dir))
+    for line in context.components.substitutions():
+        log.warning("substituted: %s", line)
+    return None if result is None or not math.isfinite(result) else float(result)
+
+
+def _method_name(cfg: DictConfig) -> str:
+    try:
+        from hydra.core.hydra_config import HydraConfig
+
+        choice = HydraConfig.get().runtime.choices.get("method")
+        if choice:
+            return str(choice)
+    except (ValueError, ImportError):
+        pass
+    return str(cfg.tracker.name)
+
+
+def _score(clip: Clip, tracks: Tracks, cfg: DictConfig) -> dict[str, Any]:
+    from tapkit.eval import score_tracks
+
+    truth = clip.truth
+    assert truth is not None
+    protocol = str(cfg.eval.protocol)
+    scores = score_tracks(
+        tracks.xy,
+        tracks.occluded,
+        truth.tracks.xy,
+        truth.tracks.occluded,
+        truth.queries.to_tyx(),
+        (clip.width, clip.height),
+        group=truth.queries.group,
+        protocol=protocol,
+        labelled=truth.labelled,
+        oob_rule=str(cfg.eval.oob_rule) if protocol == "surgmotion_paper" else None,
+        include_temporal_coherence=bool(cfg.eval.temporal_coherence),
+    )
+    return scores
+
+
+def _write_overlay(
+    run_dir: Path, clip: Clip, tracks: Tracks, queries: Queries, cfg: DictConfig
+) -> dict[str, Any]:
+    from tapkit.viz import write_overlay
+
+    info = write_overlay(
+        run_dir / "overlay.mp4", clip.frames, tracks, queries.group, fps=clip.fps,
+        trail=int(cfg.output.trail),
+    )
+    return {"path": "overlay.mp4", "codec": getattr(info, "codec", None)}
+
+
+def format_summary(metrics: dict[str, Any], run_dir: Path) -> str:
+    """The short table printed at the end of a run."""
+    lines = [f"tapkit: {metrics['method']} on {metrics['sequence']} -> {run_dir}"]
+    ran = ", ".join(f"{k}={v.get('name')}" for k, v in metrics["components"].items())
+    lines.append(f"  components: {ran}")
+    for line in metrics.get("substitutions", []):
+        lines.append(f"  SUBSTITUTED: {line}")
+    groups = [g for g in ("tools", "tissue", "all") if metrics.get(g)]
+    if groups:
+        header = f"  {'group':<8}" + "".join(f"{_short(m):>10}" for m in TABLE_METRICS)
+        lines.append(header)
+        for group in groups:
+            row = metrics[group]
+            cells = "".join(f"{100 * row[m]:>10.1f}" for m in TABLE_METRICS)
+            lines.append(f"  {group:<8}{cells}")
+        lines.append(f"  (percent; protocol {metrics['protocol'].get('name', '?')})")
+    else:
+        lines.append("  no ground truth: tracks written, not scored")
+    timing = metrics.get("timing", {})
+    lines.append("  time: " + ", ".join(f"{k} {v:.1f}s" for k, v in timing.items()))
+    return "\n".join(lines)
+
+
+def _short(metric: str) -> str:
+    return {"average_jaccard": "AJ", "average_pts_within_thresh": "delta_avg",
+            "occlusion_accuracy": "OA"}.get(metric, metric)
