@@ -120,6 +120,8 @@ class RunContext:
         node = self.cfg.get(kind)
         if node is None:
             raise ConfigError(f"the config has no {kind!r} node", hint=f"add {kind}=<name>")
+        if "_target_" in node and self.cfg.get("allow_custom_targets", False):
+            return self._build_custom(kind, node, kwargs)
         config = self.registry.config_of(kind, node)
         extra = dict(kwargs)
         if kind in ("flow", "matcher", "mask"):
@@ -140,6 +142,20 @@ class RunContext:
             info = component.describe() if component is not None else {"name": fallback.name}
             info.update(requested=config.name, reason=missing.message)
         self.components.record(kind, info)
+        if kind in ("flow", "matcher", "mask"):
+            self._built[kind] = component
+        return component
+
+    def _build_custom(self, kind: str, node: Any, kwargs: dict[str, Any]) -> Any:
+        """``<kind>._target_=pkg.Class`` with ``allow_custom_targets=true``: the user opted in
+        to importing and calling an arbitrary class with the node (as a DictConfig)."""
+        from tapkit.registry import resolve_target
+
+        target = str(node["_target_"])
+        rest = OmegaConf.create({k: v for k, v in node.items() if k != "_target_"})
+        log.warning("%s: building custom target %s (allow_custom_targets=true)", kind, target)
+        component = resolve_target(target)(rest, **kwargs)
+        self.components.record(kind, {"name": str(node.get("name", target)), "target": target})
         if kind in ("flow", "matcher", "mask"):
             self._built[kind] = component
         return component
