@@ -1,0 +1,110 @@
+"""Atomic file writes: a reader never sees half a file, and a failed write leaves nothing.
+
+Each write goes to a temporary file in the destination's own folder (so that the final
+``os.replace`` is a rename on one file system, which POSIX makes atomic), is flushed and
+fsync'ed, and only then replaces the destination. On any failure the temporary file is removed
+and the destination is left as it was (absent, or its previous content).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+from typing import IO
+
+from tapkit.errors import DataError
+
+__all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_text"]
+
+# Errors that mean "no room", where the hint should say so.
+_DISK_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC), errno.EFBIG}
+
+
+def _write_error(path: Path, exc: OSError) -> DataError:
+    if exc.errno in _DISK_FULL:
+        return DataError(
+            f"could not write {path}: {exc.strerror or exc} (the disk may be full)",
+            hint=f"free space on the disk holding {path.parent} or write the run elsewhere "
+            "(hydra.run.dir=...)",
+        )
+    return DataError(
+        f"could not write {path}: {exc.strerror or exc} (the disk may be full or the folder "
+        "not writable)",
+        hint=f"check that {path.parent} exists, is writable and has free space",
+    )
+
+
+@contextlib.contextmanager
+def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
+    """Open a temporary file that replaces ``path`` when the ``with`` block succeeds.
+
+    Args:
+        path: the destination; its folder is created if missing.
+        mode: ``"wb"`` or ``"w"`` (text, UTF-8).
+
+    Yields:
+        The open temporary file.
+
+    Raises:
+        DataError: on any OSError (disk full, permission, missing folder), naming ``path``.
+            No temporary file is left and ``path`` is untouched.
+
+    Example:
+        >>> import tempfile, pathlib
+        >>> target = pathlib.Path(tempfile.mkdtemp()) / "note.txt"
+        >>> with atomic_open(target, "w") as f:
+        ...     _ = f.write("hello")
+        >>> target.read_text()
+        'hello'
+    """
+    if mode not in ("wb", "w"):
+        raise ValueError(f"atomic_open supports mode 'wb' or 'w', got {mode!r}")
+    path = Path(path)
+    tmp_name: str | None = None
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+        encoding = None if "b" in mode else "utf-8"
+        with os.fdopen(fd, mode, encoding=encoding) as handle:
+            yield handle
+            handle.flush()
+            os.fsync(handle.fileno())
+        os.replace(tmp_name, path)
+        tmp_name = None
+        _fsync_folder(path.parent)
+    except OSError as exc:
+        raise _write_error(path, exc) from exc
+    finally:
+        if tmp_name is not None:
+            with contextlib.suppress(OSError):
+                os.unlink(tmp_name)
+
+
+def _fsync_folder(folder: Path) -> None:
+    # Makes the rename itself durable; not possible on every platform, so best effort.
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_open`)."""
+    with atomic_open(path, "wb") as handle:
+        handle.write(data)
+
+
+def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+    """Write UTF-8 ``text`` to ``path`` atomically (see :func:`atomic_open`)."""
+    with atomic_open(path, "w") as handle:
+        handle.write(text)

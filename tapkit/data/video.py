@@ -1,0 +1,147 @@
+"""Video files (mp4, avi, mov, mkv) read with OpenCV, and the frame-folder-or-video switch."""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+from tapkit.data.frames import read_frames, select_indices
+from tapkit.errors import DataError
+
+__all__ = ["DEFAULT_FPS", "VIDEO_SUFFIXES", "read_frames_or_video", "read_video"]
+
+logger = logging.getLogger(__name__)
+
+#: File suffixes read as videos (lower case; matching ignores case).
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v")
+#: Frame rate assumed when a container does not say (and for frame folders).
+DEFAULT_FPS = 10.0
+
+
+def read_video(
+    path: str | os.PathLike,
+    max_frames: int | None = None,
+    stride: int = 1,
+    min_frames: int = 2,
+) -> tuple[np.ndarray, float]:
+    """Decode a video file.
+
+    Args:
+        path: an mp4 / avi / mov / mkv file OpenCV's backend can open.
+        max_frames: keep at most this many frames (after ``stride``); decoding stops there.
+        stride: keep every ``stride``-th frame, starting at the first.
+        min_frames: fewer frames than this is an error.
+
+    Returns:
+        frames uint8 ``[T, H, W, 3]`` RGB, and the frame rate of the frames returned (the
+        container's rate divided by ``stride``; :data:`DEFAULT_FPS` if the container has none).
+
+    Raises:
+        DataError: naming the file, if it is missing, cannot be opened, yields no frame or
+            too few frames.
+
+    Example:
+        >>> import tempfile, cv2
+        >>> path = tempfile.mkdtemp() + "/clip.mp4"
+        >>> writer = cv2.VideoWriter(path, cv2.VideoWriter_fourcc(*"mp4v"), 5.0, (32, 16))
+        >>> for i in range(4):
+        ...     _ = writer.write(np.full((16, 32, 3), 60 * i, np.uint8))
+        >>> writer.release()
+        >>> frames, fps = read_video(path)
+        >>> frames.shape, fps
+        ((4, 16, 32, 3), 5.0)
+    """
+    import cv2
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(
+            f"video file {path} does not exist" if not path.exists() else f"{path} is not a file",
+            hint="give the path of an mp4 / avi / mov file, or a folder of frames",
+        )
+    # Validates stride and max_frames with the same messages as frame folders.
+    select_indices(1, max_frames, stride)
+    stride = int(stride or 1)
+    capture = cv2.VideoCapture(str(path))
+    try:
+        if not capture.isOpened():
+            raise DataError(
+                f"cannot open video file {path}: OpenCV has no decoder for it or it is damaged",
+                hint="re-encode it as H.264 mp4 (ffmpeg -i in -c:v libx264 out.mp4) or extract "
+                "its frames to a folder",
+            )
+        fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0)
+        frames: list[np.ndarray] = []
+        index = 0
+        while max_frames is None or len(frames) < int(max_frames):
+            if index % stride == 0:
+                ok, frame = capture.read()
+            else:
+                ok = capture.grab()  # skip without decoding to RGB
+                frame = None
+            if not ok:
+                break
+            if frame is not None:
+                if frames and frame.shape != frames[0].shape:
+                    raise DataError(
+                        f"video file {path} changes frame size at frame {index}: "
+                        f"{frame.shape[1]}x{frame.shape[0]} after "
+                        f"{frames[0].shape[1]}x{frames[0].shape[0]}",
+                        hint="re-encode it at one size",
+                    )
+                frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB))
+            index += 1
+    finally:
+        capture.release()
+    if not frames:
+        raise DataError(
+            f"video file {path} opened but yielded no frame",
+            hint="the file may be empty or damaged; re-encode it or extract its frames",
+        )
+    if len(frames) < min_frames:
+        raise DataError(
+            f"video file {path} gives {len(frames)} frame(s) after selection; at least "
+            f"{min_frames} are needed to track points",
+            hint="check max_frames and stride",
+        )
+    if not math.isfinite(fps) or fps <= 0:
+        logger.info("%s: no frame rate in the container; assuming %.1f fps", path, DEFAULT_FPS)
+        fps = DEFAULT_FPS
+    return np.stack(frames), fps / stride
+
+
+def read_frames_or_video(
+    path: str | os.PathLike,
+    max_frames: int | None = None,
+    stride: int = 1,
+) -> tuple[np.ndarray, float]:
+    """Read a video file or a folder of frames, whichever ``path`` is.
+
+    Returns:
+        frames uint8 ``[T, H, W, 3]`` RGB and a frame rate (:data:`DEFAULT_FPS` / ``stride``
+        for folders).
+
+    Raises:
+        DataError: if ``path`` is missing, is a file without a video suffix, or cannot be read.
+    """
+    path = Path(path)
+    if path.is_dir():
+        return read_frames(path, max_frames=max_frames, stride=stride), DEFAULT_FPS / int(
+            stride or 1
+        )
+    if not path.exists():
+        raise DataError(
+            f"video or frame folder {path} does not exist",
+            hint="give an mp4 / avi / mov file or a folder of frames (relative paths are taken "
+            "from the directory you started in)",
+        )
+    if path.suffix.lower() not in VIDEO_SUFFIXES:
+        raise DataError(
+            f"{path} is neither a frame folder nor a video ({', '.join(VIDEO_SUFFIXES)})",
+            hint="give a video file or the folder that holds the frames",
+        )
+    return read_video(path, max_frames=max_frames, stride=stride)
