@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 from hydra.core.config_store import ConfigStore
 
@@ -49,6 +50,21 @@ def register_configs(host: PluginHost, store: ConfigStore | None = None) -> None
 
     @dataclass
     class Schema:
+        seed: int = 0
+        device: str = "auto"
+        debug: bool = False
+        progress: bool = True
+        cache_dir: str = "~/.cache/tapkit"
+        allow_custom_targets: bool = False
+        # Groups: filled by the defaults list (component dataclasses, data YAML).
+        data: Any = None
+        flow: Any = None
+        matcher: Any = None
+        mask: Any = None
+        deformation: Any = None
+        rigidity: Any = None
+        tracker: Any = None
+        trainer: Any = None
         train: TrainConfig = field(default_factory=TrainConfig)
         loss: LossConfig = field(default_factory=LossConfig)
         render: RenderConfig = field(default_factory=RenderConfig)
