@@ -126,7 +126,9 @@ def data_config_from(node: Any) -> DataConfig:
         node = OmegaConf.create(node)
     if not isinstance(node, DictConfig):
         raise ConfigError(f"data config must be a mapping, got {type(node).__name__}")
-    kind = None if "kind" not in node or OmegaConf.is_missing(node, "kind") else node["kind"]
+    # `in` is False for a ??? value; keys() lists it.
+    has_kind = "kind" in node.keys() and not OmegaConf.is_missing(node, "kind")
+    kind = node["kind"] if has_kind else None
     if kind not in DATA_CONFIGS:
         raise ConfigError(
             f"data.kind is {kind!r}; expected one of {sorted(DATA_CONFIGS)}",
@@ -142,7 +144,7 @@ def data_config_from(node: Any) -> DataConfig:
         raise ConfigError(
             f"bad data config for kind {kind!r}"
             + (f" at data.{key}" if key else "")
-            + f": {exc.msg if hasattr(exc, 'msg') else exc}",
+            + f": {str(getattr(exc, 'msg', exc)).splitlines()[0]}",
             hint=f"data options of kind {kind!r}: {fields}",
         ) from exc
     missing = sorted(OmegaConf.missing_keys(merged))

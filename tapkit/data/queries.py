@@ -141,7 +141,7 @@ def read_queries(
     if bad.size:
         i = int(bad[0])
         raise DataError(
-            f"query file {path}: query {i} has frame t={t[i]!r}, not an integer frame index",
+            f"query file {path}: query {i} has frame t={float(t[i]):g}, not an integer frame index",
             hint="the first column is the frame index (t, y, x order)",
         )
     group = None
@@ -151,7 +151,7 @@ def read_queries(
         if bad.size:
             i = int(bad[0])
             raise DataError(
-                f"query file {path}: query {i} has group {g[i]!r}; expected 1, 0 or -1",
+                f"query file {path}: query {i} has group {float(g[i]):g}; expected 1, 0 or -1",
                 hint="the 4th column is the group: 1 tool, 0 tissue, -1 unknown",
             )
         group = g.astype(np.int8)
