@@ -67,7 +67,8 @@ def list_frame_files(
         what: what the files are, for error messages ("frame", "mask").
 
     Returns:
-        The files, possibly empty (callers decide how many they need).
+        The files, possibly empty (callers decide how many they need). Hidden files (names
+        starting with ".") are skipped.
 
     Raises:
         DataError: if ``folder`` does not exist or is not a folder.
@@ -84,7 +85,12 @@ def list_frame_files(
             hint="give a folder of images, or a video file with a video suffix (.mp4, .avi, .mov)",
         )
     accepted = {s.lower() for s in suffixes}
-    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in accepted]
+    # Hidden files are skipped: macOS copies leave "._00000.jpg" resource forks beside frames.
+    files = [
+        p
+        for p in folder.iterdir()
+        if p.is_file() and p.suffix.lower() in accepted and not p.name.startswith(".")
+    ]
     return sorted(files, key=lambda p: natural_key(p.name))
 
 

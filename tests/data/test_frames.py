@@ -34,6 +34,7 @@ class TestReadFrames:
         folder = tmp_path / "f"
         helpers.write_frame_folder(folder, helpers.random_frames(2, 8, 8), names=["0.png", "1.bmp"])
         (folder / "notes.txt").write_text("not a frame")
+        (folder / "._0.png").write_bytes(b"macOS resource fork")
         assert read_frames(folder).shape == (2, 8, 8, 3)
 
     def test_jpeg(self, tmp_path, helpers):

@@ -159,3 +159,24 @@ class TestYamlOptions:
             cfg = compose(overrides=["+data=video", "data.path=clip.mp4"])
         assert cfg.data.kind == "video" and cfg.data.path == "clip.mp4"
         assert data_config_from(cfg.data).grid_step == 16
+
+
+def test_resolve_path_under_hydra_uses_the_original_directory(tmp_path, monkeypatch):
+    """With Hydra initialised (and its job dir as cwd), paths resolve from where the user
+    started (hydra.runtime.cwd)."""
+    from hydra import compose, initialize_config_dir
+    from hydra.core.hydra_config import HydraConfig
+
+    started, job = tmp_path / "started", tmp_path / "job"
+    started.mkdir()
+    job.mkdir()
+    with initialize_config_dir(str(CONF_DATA.parent), version_base=None):
+        cfg = compose(overrides=["+data=demo"], return_hydra_config=True)
+    cfg.hydra.runtime.cwd = str(started)
+    HydraConfig.instance().set_config(cfg)
+    try:
+        monkeypatch.chdir(job)
+        assert resolve_path("clip.mp4") == started / "clip.mp4"
+    finally:
+        HydraConfig.instance().cfg = None
+    assert resolve_path("clip.mp4") == job / "clip.mp4"
