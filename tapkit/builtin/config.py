@@ -82,14 +82,16 @@ class ColorMasksConfig(ComponentConfig):
     cleaned morphologically."""
 
     name: str = "color"
-    max_saturation: float = 0.35  # HSV saturation (0-1) below which a pixel may be metal
+    max_saturation: float = 0.30  # HSV saturation (0-1) below which a pixel may be metal
     min_value: float = 0.12  # HSV value (0-1) above which (too dark is shadow, not metal)
     max_redness: float = 0.12  # max (r - max(g, b)) in [0, 1]: tissue is red, metal is not
     open_radius: int = 2  # morphological opening radius, pixels (removes speckle)
     close_radius: int = 4  # morphological closing radius, pixels (fills the shaft)
-    min_area_fraction: float = 0.002  # drop components smaller than this fraction of the frame
+    min_area_fraction: float = 0.005  # drop components smaller than this fraction of the frame
     temporal_window: int = 1  # median over this many frames (1 = per frame)
     border_connected: bool = False  # keep only components touching the frame border
+    fill_holes: bool = True  # fill background holes enclosed by a tool region
+    work_width: int = 640  # segment at this width (radii are pixels at it); 0 = native size
 
 
 @dataclass
