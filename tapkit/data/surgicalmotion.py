@@ -180,6 +180,11 @@ def read_surgicalmotion_annotation(
             )
         if num_frames is None:
             num_frames = video.shape[0]
+        elif video.shape[0] != num_frames:
+            raise DataError(
+                f"{source}: 'video' has {video.shape[0]} frames but the sequence has {num_frames}",
+                hint="the annotation belongs to another version of the sequence",
+            )
         if size is not None and (video.shape[2], video.shape[1]) != tuple(size):
             raise DataError(
                 f"{source}: 'video' is {video.shape[2]}x{video.shape[1]} but the frames are "

@@ -107,6 +107,13 @@ class TestSurgicalMotionErrors:
         message = str(info.value)
         assert "seq01.pkl" in message and key.split(".")[-1] in message, message
 
+    def test_annotation_of_another_length(self, tmp_path, helpers):
+        helpers.make_surgicalmotion(tmp_path, t=5)
+        (tmp_path / "data" / "seq01" / "color" / "00004.png").unlink()
+        (tmp_path / "data" / "seq01" / "mask" / "00004.png").unlink()
+        with pytest.raises(DataError, match="'video' has 5 frames but the sequence has 4"):
+            read_surgicalmotion(tmp_path, "seq01")
+
     def test_npz_missing_key_uses_flat_name(self, tmp_path, helpers):
         helpers.make_surgicalmotion(tmp_path, annotation="npz")
         path = tmp_path / "Anotation" / "seq01.npz"
