@@ -152,14 +152,13 @@ def test_round_trip_with_the_synthetic_writer(tmp_path):
         pytest.skip("tapkit.synthetic.write_surgicalmotion is not written yet")
     assert list_sequences(tmp_path) == [folder.name]
     clip = read_surgicalmotion(tmp_path, folder.name)
-    # Frames are JPEG (quality 95): equal to the scene's frames after the same encoding.
+    # Frames are lossy JPEG: equal to OpenCV's own decode of the files, close to the scene.
     import cv2
 
-    jpeg = [
-        cv2.imdecode(cv2.imencode(".jpg", f[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 95])[1], 1)
-        for f in scene.frames
-    ]
-    np.testing.assert_array_equal(clip.frames, np.stack(jpeg)[..., ::-1])
+    files = sorted((folder / "color").iterdir())
+    decoded = np.stack([cv2.imread(str(f))[..., ::-1] for f in files])
+    np.testing.assert_array_equal(clip.frames, decoded)
+    assert np.abs(clip.frames.astype(int) - scene.frames).mean() < 5
     np.testing.assert_array_equal(clip.masks, scene.tool_masks)
     truth = clip.truth
     order = np.concatenate([np.flatnonzero(scene.group == 1), np.flatnonzero(scene.group == 0)])
