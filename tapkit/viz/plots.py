@@ -95,7 +95,7 @@ def render_per_video_metrics(
         )
     )
     methods = _ordered([str(row["method"]) for row in rows])
-    videos = sorted(set(_video_of(row) for row in rows))
+    videos = _ordered([_video_of(row) for row in rows])  # as given: a suite keeps its order
     values = {
         (str(row.get("group", "all")), str(row["method"]), _video_of(row)): float(row[metric])
         for row in rows
@@ -112,7 +112,8 @@ def render_per_video_metrics(
     plot_h = 220
     width = left + right + slot * len(labels) + slot // 2
     legend_w = sum(text_size(m, font)[0] + 40 for m in methods)
-    width = max(width, legend_w + left + right, 420)
+    title_w = text_size(title, font)[0] if title else 0
+    width = max(width, legend_w + left + right, title_w + left + right)
     title_h = 2 * font if title else 0
     legend_h = 2 * font
     panel_h = top + font + 8 + plot_h + label_h + 8
@@ -133,7 +134,7 @@ def render_per_video_metrics(
         draw_text(image, f"{metric_label(metric)} — {group}", (left, y0), font, _INK)
         axis_top = y0 + font + 8
         axis_bottom = axis_top + plot_h
-        axis_right = width - right
+        axis_right = left + slot * len(labels) + slot // 2
 
         def y_of(fraction: float, top_: int = axis_top, bottom_: int = axis_bottom) -> int:
             return int(round(bottom_ - np.clip(fraction, 0.0, 1.0) * (bottom_ - top_)))
@@ -203,7 +204,8 @@ def plot_per_video_metrics(
 
     Args:
         path_png: the PNG to write, atomically.
-        rows: one dict per (method, video, group): ``method``, ``sequence`` (or ``video``),
+        rows: one dict per (method, video, group), videos in the order to plot them:
+            ``method``, ``sequence`` (or ``video``),
             optionally ``group`` (``tools``, ``tissue``, ``all``; default ``all``), and the
             metric as a fraction in [0, 1]. Rows without the metric are ignored; NaN values
             leave a gap. A last bar group shows each method's mean over the videos.
