@@ -58,8 +58,8 @@ TISSUE_POINTS = 15
 POINTS_PER_INSTRUMENT = 5
 _SMOKE_COLOUR = np.array([226.0, 220.0, 218.0], np.float32)
 _ENTER_SPEED = 18.0  # peak speed of an instrument entering or leaving, px/frame
-_SPECULAR_MASK_LEVEL = 0.04
-_BLUR_STEP = 2.5  # px of instrument travel per motion-blur sample  # highlight fraction above which a pixel counts as specular
+_SPECULAR_MASK_LEVEL = 0.04  # highlight fraction above which a pixel counts as specular
+_BLUR_STEP = 2.5  # px of instrument travel per motion-blur sample
 
 
 @dataclass
@@ -585,6 +585,13 @@ def _occlusion(
 def generate_scene(cfg: SceneConfig | None = None) -> SyntheticScene:
     """Render a scene and its exact ground truth from a config (deterministic in ``cfg.seed``).
 
+    Args:
+        cfg: the scene knobs; the default is the 40-frame 320x256 'medium' demo scene.
+
+    Returns:
+        The frames, masks, point tracks with occlusion, and the analytic motions behind
+        ``SyntheticScene.flow``.
+
     >>> scene = generate_scene(SceneConfig(seed=1, num_frames=4, width=64, height=48))
     >>> scene.frames.shape, scene.points_xy.shape
     ((4, 48, 64, 3), (25, 4, 2))
@@ -638,22 +645,11 @@ def generate_scene(cfg: SceneConfig | None = None) -> SyntheticScene:
         frames[t] = np.clip(rgb + 0.5, 0, 255).astype(np.uint8)
 
     # Points: instrument points rigidly attached to their parts, then textured tissue points.
-    tool_xy, tool_owner, tool_part = [], [], []
-    for k in range(k_tools):
-        for slot in _instrument_point_templates(shape):
-            jitter = rng_points.uniform(-0.08, 0.08, 2) * shape.half_width
-            for part, lx, ly in slot:
-                local = np.array([lx, ly]) + jitter
-                xy = part_a[k, :, part] @ local + part_b[k, :, part]
-                _, hidden = _occlusion(xy[None], instrument_ids, np.array([k + 1]))
-                if not hidden.all():
-                    break
-            else:
-                part, xy = _visible_part_pixel(k, slot[0][0], xy, part_ids, part_a, part_b)
-            tool_xy.append(xy)
-            tool_owner.append(k + 1)
-            tool_part.append(1 + 4 * k + part)
-    tool_xy = np.asarray(tool_xy, np.float64).reshape(-1, t_len, 2)
+    tool_xy, tool_part = _attach_tool_points(
+        rng_points, shape, instrument_ids, part_ids, part_a, part_b
+    )
+    tool_owner = ((tool_part - 1) // 4 + 1).tolist()
+    tool_part = tool_part.tolist()
     tissue_xy = _select_tissue_points(
         cfg, rng_points, motion, tissue, canonical_offset, instrument_ids, specular_mask
     )
@@ -857,6 +853,39 @@ def _composite_instruments(
     diff = np.abs(total - nominal)
     blurred = np.maximum(np.maximum(diff[..., 0], diff[..., 1]), diff[..., 2]) > 1.0
     return total, blurred
+
+
+def _attach_tool_points(
+    rng: np.random.Generator,
+    shape: InstrumentShape,
+    instrument_ids: np.ndarray,
+    part_ids: np.ndarray,
+    part_a: np.ndarray,
+    part_b: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Points rigidly attached to each instrument's parts, each visible in some frame.
+
+    Returns:
+        trajectories float64 [5 K, T, 2] and part ids int [5 K] (as in ``part_ids``).
+    """
+    slots = _instrument_point_templates(shape)
+    assert len(slots) == POINTS_PER_INSTRUMENT
+    trajectories, parts = [], []
+    for k in range(part_a.shape[0]):
+        for slot in slots:
+            jitter = rng.uniform(-0.08, 0.08, 2) * shape.half_width
+            for part, lx, ly in slot:
+                local = np.array([lx, ly]) + jitter
+                xy = part_a[k, :, part] @ local + part_b[k, :, part]
+                _, hidden = _occlusion(xy[None], instrument_ids, np.array([k + 1]))
+                if not hidden.all():
+                    break
+            else:
+                part, xy = _visible_part_pixel(k, slot[0][0], xy, part_ids, part_a, part_b)
+            trajectories.append(xy)
+            parts.append(1 + 4 * k + part)
+    t_len = part_a.shape[1]
+    return np.asarray(trajectories, np.float64).reshape(-1, t_len, 2), np.asarray(parts)
 
 
 def _visible_part_pixel(

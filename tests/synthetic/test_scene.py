@@ -278,12 +278,13 @@ class TestKnobs:
         assert (s.occluded[tissue] & s.in_view[tissue]).any()
 
     def test_fast_motion_default_size(self):
-        base = dict(num_frames=8, enter_exit=False)
+        """Fast phases move instruments by more than 10 px a frame at 320x256, with blur."""
+        base = dict(num_frames=6, enter_exit=False, specular=False)
         fast = generate_scene(SceneConfig(seed=0, fast_motion=1.0, **base))
         step = np.linalg.norm(np.diff(fast.points_xy[fast.group == 1], axis=1), axis=-1)
         assert step.max() > 10.0
         assert fast.blur_mask.any()
-        slow = generate_scene(SceneConfig(seed=0, fast_motion=0.0, **base))
+        slow = generate_scene(SceneConfig(seed=0, fast_motion=0.0, motion_blur=False, **base))
         slow_step = np.linalg.norm(np.diff(slow.points_xy[slow.group == 1], axis=1), axis=-1)
         assert slow_step.max() < step.max()
 
