@@ -153,13 +153,26 @@ class FarnebackFlow(_OpenCVFlow):
     def _pair_flow(self, gray_i: np.ndarray, gray_j: np.ndarray) -> np.ndarray:
         c = self.config
         return cv2.calcOpticalFlowFarneback(
-            gray_i, gray_j, None, c.pyr_scale, c.levels, c.winsize, c.iterations, c.poly_n,
-            c.poly_sigma, 0,
+            gray_i,
+            gray_j,
+            None,
+            c.pyr_scale,
+            c.levels,
+            c.winsize,
+            c.iterations,
+            c.poly_n,
+            c.poly_sigma,
+            0,
         )
 
     def describe(self) -> dict[str, Any]:
         c = self.config
         return {
-            "name": c.name, "pyr_scale": c.pyr_scale, "levels": c.levels, "winsize": c.winsize,
-            "iterations": c.iterations, "poly_n": c.poly_n, "poly_sigma": c.poly_sigma,
+            "name": c.name,
+            "pyr_scale": c.pyr_scale,
+            "levels": c.levels,
+            "winsize": c.winsize,
+            "iterations": c.iterations,
+            "poly_n": c.poly_n,
+            "poly_sigma": c.poly_sigma,
         }

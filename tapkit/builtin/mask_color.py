@@ -57,9 +57,7 @@ def _fill_holes(mask: np.ndarray) -> np.ndarray:
     count, labels = cv2.connectedComponents(background, connectivity=4)
     if count <= 1:
         return mask
-    border = np.unique(
-        np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]])
-    )
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     outside = np.isin(labels, border) & (background > 0)
     return ~outside
 
@@ -180,9 +178,15 @@ class ColorMasks(MaskProvider):
     def describe(self) -> dict[str, Any]:
         c = self.config
         return {
-            "name": c.name, "max_saturation": c.max_saturation, "min_value": c.min_value,
-            "max_redness": c.max_redness, "open_radius": c.open_radius,
-            "close_radius": c.close_radius, "min_area_fraction": c.min_area_fraction,
-            "temporal_window": c.temporal_window, "border_connected": c.border_connected,
-            "fill_holes": c.fill_holes, "work_width": c.work_width,
+            "name": c.name,
+            "max_saturation": c.max_saturation,
+            "min_value": c.min_value,
+            "max_redness": c.max_redness,
+            "open_radius": c.open_radius,
+            "close_radius": c.close_radius,
+            "min_area_fraction": c.min_area_fraction,
+            "temporal_window": c.temporal_window,
+            "border_connected": c.border_connected,
+            "fill_holes": c.fill_holes,
+            "work_width": c.work_width,
         }

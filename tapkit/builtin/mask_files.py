@@ -28,14 +28,18 @@ from tapkit.types import Clip
 log = logging.getLogger(__name__)
 
 _IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-_NO_MASKS_HINT = "pass data.masks=<folder> (one mask image per frame), or use mask=color / mask=none"
+_NO_MASKS_HINT = (
+    "pass data.masks=<folder> (one mask image per frame), or use mask=color / mask=none"
+)
 
 
 def _mask_files(folder: Path) -> list[Path]:
     return sorted(p for p in folder.iterdir() if p.suffix.lower() in _IMAGE_SUFFIXES)
 
 
-def _read_folder(folder: Path, threshold: int, num_frames: int, size: tuple[int, int]) -> np.ndarray:
+def _read_folder(
+    folder: Path, threshold: int, num_frames: int, size: tuple[int, int]
+) -> np.ndarray:
     """Private cv2 reader: bool [T, H, W] from a folder of mask images.
 
     Args:

@@ -46,7 +46,10 @@ def _gray(image: np.ndarray) -> np.ndarray:
 
 
 def local_motion_consistent(
-    xy_i: np.ndarray, xy_j: np.ndarray, neighbours: int, max_deviation: float,
+    xy_i: np.ndarray,
+    xy_j: np.ndarray,
+    neighbours: int,
+    max_deviation: float,
     passes: int = _CONSISTENCY_PASSES,
 ) -> np.ndarray:
     """Which matches move like their spatial neighbours.
@@ -142,16 +145,23 @@ class SIFTMatcher(Matcher):
             consistent = local_motion_consistent(
                 matched_i, matched_j, int(c.neighbours), float(c.consistency_px)
             )
-            matched_i, matched_j, ratio = matched_i[consistent], matched_j[consistent], ratio[
-                consistent
-            ]
+            matched_i, matched_j, ratio = (
+                matched_i[consistent],
+                matched_j[consistent],
+                ratio[consistent],
+            )
         score = np.clip(1.0 - ratio, 0.0, 1.0)
         return Matches(matched_i, matched_j, score)
 
     def describe(self) -> dict[str, Any]:
         c = self.config
         return {
-            "name": c.name, "max_features": c.max_features, "ratio": c.ratio, "mutual": c.mutual,
-            "local_consistency": c.local_consistency, "neighbours": c.neighbours,
-            "consistency_px": c.consistency_px, "contrast_threshold": c.contrast_threshold,
+            "name": c.name,
+            "max_features": c.max_features,
+            "ratio": c.ratio,
+            "mutual": c.mutual,
+            "local_consistency": c.local_consistency,
+            "neighbours": c.neighbours,
+            "consistency_px": c.consistency_px,
+            "contrast_threshold": c.contrast_threshold,
         }

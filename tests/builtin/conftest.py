@@ -28,10 +28,11 @@ def surgery_frame():
     if not (folder / "frame.png").is_file():
         pytest.skip(f"real data not found at {folder}")
     frame = cv2.cvtColor(cv2.imread(str(folder / "frame.png")), cv2.COLOR_BGR2RGB)
-    parts = [cv2.imread(str(folder / name), cv2.IMREAD_UNCHANGED) for name in
-             ("left_frame.png", "right_frame.png")]
+    parts = [
+        cv2.imread(str(folder / name), cv2.IMREAD_UNCHANGED)
+        for name in ("left_frame.png", "right_frame.png")
+    ]
     tool = np.zeros(frame.shape[:2], bool)
     for part in parts:
         tool |= part > 0  # 10 shaft, 20 wrist, 30 clasper: all instrument
     return frame, tool
-

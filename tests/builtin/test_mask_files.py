@@ -35,7 +35,7 @@ def small_clip(masks=None) -> Clip:
 def example_masks() -> np.ndarray:
     masks = np.zeros((3, 24, 32), bool)
     for t in range(3):
-        masks[t, 4:12, 3 + 5 * t:13 + 5 * t] = True
+        masks[t, 4:12, 3 + 5 * t : 13 + 5 * t] = True
     return masks
 
 

@@ -47,7 +47,8 @@ class TestSIFTMatcher:
     def test_local_check_improves_precision(self, scene):
         with_check, _ = precision_within(SIFTMatcher(SIFTConfig()), scene, DISTANT_PAIRS[:4])
         without, _ = precision_within(
-            SIFTMatcher(SIFTConfig(local_consistency=False, mutual=False)), scene,
+            SIFTMatcher(SIFTConfig(local_consistency=False, mutual=False)),
+            scene,
             DISTANT_PAIRS[:4],
         )
         assert with_check >= without

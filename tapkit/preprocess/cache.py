@@ -1,0 +1,308 @@
+"""The on-disk cache of the preprocessing: keys, layout, atomic per-pair files, manifests.
+
+Layout under ``cache_root``::
+
+    <clip name>-<frames hash>/                  one folder per clip content
+        masks-<mask key>.npz                     tool masks, packed bits
+        flow-<flow key>/                         Supervision.cache_dir
+            manifest.json                        inputs, schedule, status
+            direct/00003_00005.npz               flow float32 [H,W,2], cycle + occluded bits
+            chain/00003_00009.npz                chain validity bits, replaced bits, values
+            counts.npz, count_maps.npy           pair stats int64 [T,T], count maps uint16
+            matches-<match key>/
+                manifest.json
+                00003_00040.npz                  xy_i, xy_j, score, flow_consistent
+
+Keys are SHA-256 hashes (first 16 hex digits) of a JSON document of everything that changes
+the stored result, plus :data:`FORMAT_VERSION`:
+
+- frames hash: the frames' bytes, shape and dtype;
+- flow key: frames hash, the flow supervisor (class, ``describe()`` and its config
+  dataclass), and every :class:`~tapkit.preprocess.config.PreprocessConfig` field except the
+  match fields and ``batch_pairs``;
+- match key (inside a flow folder, so the flows are implied): the matcher (class, describe,
+  config) and the match fields;
+- mask key: the mask provider (class, describe, config) and a hash of ``clip.masks``.
+
+Splitting the key this way means changing the matcher or the masks never recomputes flows,
+the expensive part. Each pair is one file, written to a temporary name in the same folder and
+renamed with ``os.replace`` (atomic on POSIX), so an interrupted run leaves only whole files, and
+a rerun skips every pair whose file exists. Files are not fsync'ed (thousands of small files):
+the cache survives a killed or interrupted process, not a power cut in mid-write; delete the
+flow folder if that happened.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import io
+import json
+import logging
+import os
+import re
+import tempfile
+import zipfile
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tapkit.preprocess.chain import ChainedFlow, DirectFlow
+from tapkit.preprocess.config import MATCH_FIELDS, NON_KEY_FIELDS, PreprocessConfig
+from tapkit.types import Matches
+
+log = logging.getLogger(__name__)
+
+#: Bump when the layout or the meaning of a stored array changes: old caches are then ignored.
+FORMAT_VERSION = 1
+
+Pair = tuple[int, int]
+
+
+# Keys -----------------------------------------------------------------------------------------
+
+
+def _digest(document: Any) -> str:
+    text = json.dumps(document, sort_keys=True, default=str, separators=(",", ":"))
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def array_hash(array: np.ndarray | None) -> str | None:
+    """SHA-256 of an array's bytes, shape and dtype (None for None)."""
+    if array is None:
+        return None
+    array = np.ascontiguousarray(array)
+    digest = hashlib.sha256(f"{array.shape}|{array.dtype}|".encode())
+    digest.update(memoryview(array.reshape(-1).view(np.uint8)))
+    return digest.hexdigest()
+
+
+def component_fingerprint(component: Any) -> dict[str, Any] | None:
+    """What identifies a component's results: its class, ``describe()`` and config fields.
+
+    The config is included as well as ``describe()`` because a component may describe itself
+    briefly (the base classes report only ``name``) while every config field can change what
+    it computes.
+    """
+    if component is None:
+        return None
+    cls = type(component)
+    config = getattr(component, "config", None)
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        config_doc: Any = dataclasses.asdict(config)
+    elif isinstance(config, Mapping):
+        config_doc = dict(config)
+    else:
+        config_doc = repr(config)
+    if isinstance(config_doc, dict):
+        # The device a component runs on does not change what it computes.
+        config_doc.pop("device", None)
+    return {
+        "class": f"{cls.__module__}.{cls.__qualname__}",
+        "describe": component.describe(),
+        "config": config_doc,
+    }
+
+
+def _config_fields(config: PreprocessConfig, match: bool) -> dict[str, Any]:
+    values = dataclasses.asdict(config)
+    return {
+        k: v
+        for k, v in values.items()
+        if k not in NON_KEY_FIELDS and ((k in MATCH_FIELDS) == match)
+    }
+
+
+def flow_key_document(frames_hash: str, flow: Any, config: PreprocessConfig) -> dict[str, Any]:
+    """The JSON document hashed into the flow key (also written to the manifest)."""
+    return {
+        "format_version": FORMAT_VERSION,
+        "frames": frames_hash,
+        "flow": component_fingerprint(flow),
+        "preprocess": _config_fields(config, match=False),
+    }
+
+
+def match_key_document(matcher: Any, config: PreprocessConfig) -> dict[str, Any]:
+    """The JSON document hashed into the match key."""
+    return {
+        "format_version": FORMAT_VERSION,
+        "matcher": component_fingerprint(matcher),
+        "preprocess": _config_fields(config, match=True),
+    }
+
+
+def mask_key_document(masks: Any, clip_masks_hash: str | None) -> dict[str, Any]:
+    """The JSON document hashed into the mask key."""
+    return {
+        "format_version": FORMAT_VERSION,
+        "mask": component_fingerprint(masks),
+        "clip_masks": clip_masks_hash,
+    }
+
+
+def key_of(document: dict[str, Any]) -> str:
+    """The 16-hex-digit key of a key document."""
+    return _digest(document)
+
+
+def clip_folder_name(name: str, frames_hash: str) -> str:
+    """``<sanitised clip name>-<first 12 digits of the frames hash>``."""
+    safe = re.sub(r"[^A-Za-z0-9._-]+", "_", name or "clip").strip("._") or "clip"
+    return f"{safe[:60]}-{frames_hash[:12]}"
+
+
+# Atomic files ---------------------------------------------------------------------------------
+
+
+def atomic_write(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and ``os.replace``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except OSError:
+            pass
+        raise
+
+
+def save_npz(path: Path, **arrays: np.ndarray) -> None:
+    """Atomically write an uncompressed npz (flows compress poorly; speed matters more)."""
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    atomic_write(path, buffer.getvalue())
+
+
+def save_json(path: Path, document: dict[str, Any]) -> None:
+    atomic_write(
+        path, (json.dumps(document, indent=1, sort_keys=True, default=str) + "\n").encode()
+    )
+
+
+def load_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
+def pack(mask: np.ndarray) -> np.ndarray:
+    """bool [...] -> uint8 bits (1 bit per pixel)."""
+    return np.packbits(np.asarray(mask, bool).reshape(-1))
+
+
+def unpack(bits: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    """Inverse of :func:`pack`."""
+    count = int(np.prod(shape))
+    return np.unpackbits(bits, count=count).reshape(shape).astype(bool)
+
+
+def pair_name(i: int, j: int) -> str:
+    return f"{i:05d}_{j:05d}.npz"
+
+
+# The flow folder ------------------------------------------------------------------------------
+
+
+class FlowCache:
+    """Reads and writes the per-pair files of one flow folder.
+
+    Args:
+        root: the flow folder (``.../flow-<key>``).
+        height: H of the frames.
+        width: W of the frames.
+    """
+
+    def __init__(self, root: Path, height: int, width: int) -> None:
+        self.root = Path(root)
+        self.shape = (height, width)
+        self.direct_dir = self.root / "direct"
+        self.chain_dir = self.root / "chain"
+        self.manifest_path = self.root / "manifest.json"
+        self.counts_path = self.root / "counts.npz"
+        self.count_maps_path = self.root / "count_maps.npy"
+
+    # direct flows
+    def direct_path(self, i: int, j: int) -> Path:
+        return self.direct_dir / pair_name(i, j)
+
+    def has_direct(self, i: int, j: int) -> bool:
+        return self.direct_path(i, j).is_file()
+
+    def write_direct(self, i: int, j: int, pair: DirectFlow) -> None:
+        save_npz(
+            self.direct_path(i, j),
+            flow=np.asarray(pair.flow, np.float32),
+            cycle_valid=pack(pair.cycle_valid),
+            occluded_reliable=pack(pair.occluded_reliable),
+        )
+
+    def read_direct(self, i: int, j: int, flow: bool = True) -> DirectFlow:
+        """The stored direct flow; ``flow=False`` reads only the masks (flow is then None)."""
+        with np.load(self.direct_path(i, j)) as data:
+            return DirectFlow(
+                flow=np.asarray(data["flow"]) if flow else None,  # type: ignore[arg-type]
+                cycle_valid=unpack(data["cycle_valid"], self.shape),
+                occluded_reliable=unpack(data["occluded_reliable"], self.shape),
+            )
+
+    # chained flows
+    def chain_path(self, i: int, j: int) -> Path:
+        return self.chain_dir / pair_name(i, j)
+
+    def has_chain(self, i: int, j: int) -> bool:
+        return self.chain_path(i, j).is_file()
+
+    def write_chain(self, i: int, j: int, chained: ChainedFlow) -> None:
+        save_npz(
+            self.chain_path(i, j),
+            valid=pack(chained.valid),
+            replaced=pack(chained.replaced),
+            values=np.asarray(chained.values, np.float32).reshape(-1, 2),
+        )
+
+    def read_chain(self, i: int, j: int, values: bool = True) -> ChainedFlow:
+        with np.load(self.chain_path(i, j)) as data:
+            return ChainedFlow(
+                valid=unpack(data["valid"], self.shape),
+                replaced=unpack(data["replaced"], self.shape),
+                values=np.asarray(data["values"]) if values else np.zeros((0, 2), np.float32),
+            )
+
+
+def readable(path: Path) -> bool:
+    """Whether an npz file opens and lists its members (a truncated file does not)."""
+    try:
+        with np.load(path) as data:
+            data.files  # noqa: B018 - reading the zip directory is the check
+        return True
+    except (OSError, ValueError, zipfile.BadZipFile, EOFError):
+        return False
+
+
+# Matches --------------------------------------------------------------------------------------
+
+
+def write_matches(path: Path, matches: Matches, flow_consistent: np.ndarray) -> None:
+    save_npz(
+        path,
+        xy_i=matches.xy_i,
+        xy_j=matches.xy_j,
+        score=matches.score,
+        flow_consistent=np.asarray(flow_consistent, bool),
+    )
+
+
+def read_matches(path: Path) -> tuple[Matches, np.ndarray]:
+    with np.load(path) as data:
+        return (
+            Matches(data["xy_i"], data["xy_j"], data["score"]),
+            np.asarray(data["flow_consistent"], bool),
+        )

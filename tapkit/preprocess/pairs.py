@@ -1,0 +1,134 @@
+"""Which ordered frame pairs get optical flow, and what each schedule costs.
+
+Two schedules (``preprocess.schedule``), for a clip of T frames, ``max_interval`` = M
+(default T - 1):
+
+``"all"`` (the reference, REFERENCE.md 5.1)
+    Direct flow for every ordered pair with 1 <= |i - j| <= M. Flow-supervisor calls:
+    ``sum_{d=1..M} 2 (T - d)``, which is T (T - 1) for M = T - 1: 3,540 for T = 60 and 62,250
+    for T = 250. With chaining on, chained flow improves the direct flow where the latter is
+    not cycle-consistent; no extra pair is added.
+
+``"window"``
+    Direct flow only for the intervals in ``window_intervals`` (default 1, 2, 3, 4, 6, 8, 12, 16,
+    24, 32; both directions), and chained flow (composition of cycle-consistent adjacent flows,
+    :mod:`tapkit.preprocess.chain`) for every other pair up to M. Flow-supervisor calls:
+    ``sum_{d in W, d <= M} 2 (T - d)``: 984 for T = 60 (28 % of all pairs) and 4,784 for
+    T = 250 (8 %). Chaining costs a bilinear warp per step (about 1-2 ms at 640x512 on a CPU
+    core), cheap next to a RAFT call.
+
+Disk (both schedules), per stored ordered pair at H x W: the flow as float32 (8 bytes per
+pixel) plus two validity masks packed to bits (2 bits per pixel): about 2.7 MB at 640x512. The
+direct flows are stored for the direct pairs, and chained flows separately (for the window
+schedule's chained-only pairs densely; for direct pairs only the pixels chaining replaced).
+So T = 60 at 640x512 takes about 9.6 GB with ``"all"`` and, with chaining to M = T - 1, about
+the same with ``"window"`` (the saving is flow-supervisor time, not disk); limit M to bound
+the disk.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from tapkit.preprocess.config import PreprocessConfig
+
+Pair = tuple[int, int]
+
+
+@dataclass(frozen=True)
+class FlowSchedule:
+    """The ordered pairs of a clip's flow preprocessing.
+
+    Attributes:
+        num_frames: T.
+        max_interval: the largest |i - j| that gets any flow.
+        direct: ordered pairs that get direct flow from the supervisor, sorted. Closed under
+            reversal (the cycle check needs both directions).
+        chained_only: ordered pairs with |i - j| <= max_interval that get only chained flow
+            (empty for ``schedule="all"``, or when chaining is off).
+    """
+
+    num_frames: int
+    max_interval: int
+    direct: tuple[Pair, ...]
+    chained_only: tuple[Pair, ...]
+
+    @property
+    def flow_calls(self) -> int:
+        """Flow-supervisor evaluations (one per ordered direct pair)."""
+        return len(self.direct)
+
+    @property
+    def stored_pairs(self) -> int:
+        """Ordered pairs that end up with flow."""
+        return len(self.direct) + len(self.chained_only)
+
+    def unordered_direct(self) -> list[Pair]:
+        """The direct pairs as (i, j) with i < j: each is computed in both directions at once."""
+        return [(i, j) for i, j in self.direct if i < j]
+
+
+def effective_max_interval(num_frames: int, config: PreprocessConfig) -> int:
+    """``config.max_interval`` clamped to the clip, ``T - 1`` when unset."""
+    longest = max(num_frames - 1, 0)
+    if config.max_interval is None:
+        return longest
+    return min(int(config.max_interval), longest)
+
+
+def flow_schedule(num_frames: int, config: PreprocessConfig) -> FlowSchedule:
+    """The flow pairs of a clip of ``num_frames`` frames under ``config``.
+
+    Args:
+        num_frames: T.
+        config: ``schedule``, ``window_intervals``, ``max_interval`` and ``chain`` are used.
+
+    Returns:
+        The :class:`FlowSchedule`.
+
+    Example:
+        >>> s = flow_schedule(60, PreprocessConfig(schedule="window"))
+        >>> s.flow_calls, s.stored_pairs
+        (984, 3540)
+        >>> flow_schedule(60, PreprocessConfig()).flow_calls
+        3540
+    """
+    longest = effective_max_interval(num_frames, config)
+    if config.schedule == "all":
+        intervals = set(range(1, longest + 1))
+    else:
+        intervals = {int(d) for d in config.window_intervals if int(d) <= longest}
+    direct = tuple(
+        sorted(
+            (i, j)
+            for i in range(num_frames)
+            for j in range(num_frames)
+            if i != j and abs(i - j) in intervals
+        )
+    )
+    chained_only: tuple[Pair, ...] = ()
+    if config.chain:
+        have = set(direct)
+        chained_only = tuple(
+            sorted(
+                (i, j)
+                for i in range(num_frames)
+                for j in range(num_frames)
+                if i != j and abs(i - j) <= longest and (i, j) not in have
+            )
+        )
+    return FlowSchedule(num_frames, longest, direct, chained_only)
+
+
+def flow_calls(num_frames: int, config: PreprocessConfig) -> int:
+    """Number of flow-supervisor evaluations, without building the pair lists.
+
+    >>> flow_calls(250, PreprocessConfig(schedule="window")), flow_calls(250, PreprocessConfig())
+    (4784, 62250)
+    """
+    longest = effective_max_interval(num_frames, config)
+    if config.schedule == "all":
+        intervals = range(1, longest + 1)
+    else:
+        intervals = sorted({int(d) for d in config.window_intervals if int(d) <= longest})
+    return sum(2 * (num_frames - d) for d in intervals)

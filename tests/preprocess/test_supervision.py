@@ -1,0 +1,111 @@
+"""The Supervision API: flows, validity, counts, matches and their flow check, errors."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tapkit.preprocess import MissingPairError, PairFlow, PreprocessConfig, Supervision, preprocess
+from tapkit.types import Matches
+
+
+@pytest.fixture
+def supervision(clip, make_flow, make_matcher, tmp_path) -> Supervision:
+    config = PreprocessConfig(
+        schedule="window", window_intervals=[1, 2], max_interval=5, min_match_interval=3
+    )
+    return preprocess(
+        clip,
+        make_flow(clip.frames),
+        make_matcher(clip.frames),
+        None,
+        config,
+        tmp_path,
+        progress=False,
+    )
+
+
+class TestSupervision:
+    def test_sizes_and_pairs(self, supervision, clip):
+        assert (supervision.num_frames, supervision.height, supervision.width) == (
+            clip.num_frames,
+            clip.height,
+            clip.width,
+        )
+        pairs = supervision.flow_pairs()
+        assert all(1 <= abs(i - j) <= 5 for i, j in pairs)
+        assert len(pairs) == sum(2 * (8 - d) for d in range(1, 6))
+
+    def test_pair_flow_types(self, supervision):
+        pair = supervision.flow(2, 3)
+        assert isinstance(pair, PairFlow)
+        assert pair.flow.dtype == np.float32 and pair.flow.shape == (40, 56, 2)
+        assert pair.cycle_valid.dtype == bool and pair.occluded_reliable.dtype == bool
+        assert not supervision.flow(0, 4).occluded_reliable.any()  # only |i - j| < 3
+
+    def test_missing_pair_is_a_clear_error(self, supervision):
+        assert not supervision.has_flow(0, 7)
+        with pytest.raises(MissingPairError, match=r"no flow for frame pair \(0, 7\)"):
+            supervision.flow(0, 7)
+        with pytest.raises(LookupError):
+            supervision.flow(3, 3)
+
+    def test_counts_match_the_masks(self, supervision):
+        stats = supervision.pair_stats()
+        assert stats.dtype == np.int64 and stats.shape == (8, 8)
+        assert (np.diag(stats) == 0).all() and stats[0, 7] == 0
+        for i in range(8):
+            total = np.zeros((40, 56), np.float32)
+            for j in range(8):
+                if supervision.has_flow(i, j):
+                    valid = supervision.flow(i, j).valid
+                    assert stats[i, j] == valid.sum()
+                    total += valid
+            count = supervision.count_map(i)
+            assert count.dtype == np.float32 and np.array_equal(count, total)
+
+    def test_valid_mask_without_the_flow(self, supervision):
+        for i, j in [(0, 1), (0, 4), (5, 3)]:
+            assert np.array_equal(supervision.valid_mask(i, j), supervision.flow(i, j).valid)
+
+    def test_matches_pass_the_flow_check(self, supervision):
+        pairs = supervision.match_pairs()
+        assert pairs and min(abs(i - j) for i, j in pairs) == 3
+        matches = supervision.matches(0, 4)  # has (chained) flow: wrong matches dropped
+        expected = matches.xy_i + 4 * np.array([1.5, -0.5], np.float32)
+        assert np.allclose(matches.xy_j, expected)
+        far = supervision.matches(0, 7)  # no flow beyond max_interval: all kept, wrong too
+        assert not np.allclose(far.xy_j, far.xy_i + 7 * np.array([1.5, -0.5], np.float32))
+
+    def test_no_matches_for_unmatched_pairs(self, supervision):
+        assert (
+            isinstance(supervision.matches(0, 1), Matches) and len(supervision.matches(0, 1)) == 0
+        )
+
+    def test_components(self, supervision):
+        assert supervision.components["flow"]["name"] == "translation"
+        assert supervision.components["mask"] == {"name": "none"}
+        assert supervision.masks is None
+
+
+class TestWithoutMatcher:
+    def test_empty_matches(self, clip, make_flow, tmp_path):
+        supervision = preprocess(
+            clip, make_flow(clip.frames), None, None, PreprocessConfig(), tmp_path, progress=False
+        )
+        assert supervision.match_pairs() == [] and len(supervision.matches(0, 5)) == 0
+        assert supervision.components["matcher"] == {"name": "none"}
+
+    def test_flow_check_off_keeps_everything(self, clip, make_flow, make_matcher, tmp_path):
+        config = PreprocessConfig(match_flow_check=False)
+        supervision = preprocess(
+            clip,
+            make_flow(clip.frames),
+            make_matcher(clip.frames),
+            None,
+            config,
+            tmp_path,
+            progress=False,
+        )
+        matches = supervision.matches(0, 4)
+        assert len(matches) == len(make_matcher(clip.frames)(clip.frames[0], clip.frames[4]))
