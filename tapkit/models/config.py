@@ -13,31 +13,43 @@ class RealNVPConfig(ComponentConfig):
     latent code (GaborNet of time), an optional depth/time-conditioned 2-D affine pre-layer,
     and a canonical colour/density GaborNet on contracted canonical points.
 
-    Defaults are the reference sizes (REFERENCE.md section 2); ``preset=fast`` shrinks them.
+    Defaults are the reference sizes (REFERENCE.md section 2), except ``affine_layers``: the
+    reference's affine MLP has 8 layers only because of a misspelt keyword (REFERENCE 2.2,
+    section 7 item 13); tapkit defaults to the 2 it meant, and ``affine_layers=8`` reproduces
+    the released model (2,010,129 bijection parameters). ``preset=fast`` shrinks the widths.
     """
 
     name: str = "realnvp"
     num_couplings: int = 6  # affine coupling layers; each transforms one coordinate
     coupling_hidden: int = 256  # width of each coupling's s,t MLP
     coupling_layers: int = 3  # hidden layers of each s,t MLP
-    pe_freqs: int = 4  # positional-encoding frequencies of the two kept coordinates
-    pe_proj_dim: int = 256  # width the encoded coordinates are projected to
-    code_dim: int = 128  # per-frame latent code size
+    pe_freqs: int = 4  # positional-encoding frequencies (pi * 2^f, f < pe_freqs)
+    pe_proj_dim: int = 256  # width the encoded kept coordinates are projected to
+    code_dim: int = 128  # per-frame latent code size (also each code projector's width)
     code_hidden: int = 256  # width of the time GaborNet that produces the codes
-    code_layers: int = 2  # layers of the time GaborNet
+    code_layers: int = 2  # hidden layers of the time GaborNet
+    code_alpha: float = 4.5  # Gamma-prior shape parameter of the time GaborNet's filters
     affine: bool = True  # the (t, z)-conditioned 2-D affine before the couplings
-    affine_layers: int = 2  # its MLP depth; the reference has 8 by accident (REFERENCE 2.2)
+    affine_layers: int = 2  # its MLP's Linear layers; the released reference has 8 by accident
     affine_hidden: int = 256  # its MLP width
     field_hidden: int = 512  # width of the canonical colour/density GaborNet
     field_layers: int = 3  # its hidden layers
+    field_alpha: float = 3.0  # Gamma-prior shape parameter of its filters
+    gabor_input_scale: float = 256.0  # GaborNet filter frequency scale (reference 256)
     s_clamp: float = 8.0  # |log-scale| clamp of each coupling
-    coupling_order: str = "yxzyxz"  # which coordinate each coupling transforms
+    coupling_order: str = "yxzyxz"  # which coordinate each coupling transforms (seed 1234's)
     contraction: bool = True  # mip-NeRF-360 contraction before the canonical field
 
 
 @dataclass
 class KMeansARAPConfig(ComponentConfig):
-    """As-rigid-as-possible prior over K-means motion clusters of lifted 3-D tool points."""
+    """As-rigid-as-possible prior over K-means motion clusters of lifted 3-D tool points.
+
+    Clusters come from batched Lloyd iterations in torch on the training device (features
+    ``[x_i - x_j, x_i, x_j]``, detached; deterministic farthest-point initialisation), not
+    scikit-learn's ``KMeans(n_init=10)``: labels can differ from the reference's on
+    ambiguous data, never on well-separated motions.
+    """
 
     name: str = "kmeans_arap"
     clusters: int = 2  # K of K-means (the reference uses 2)
@@ -45,4 +57,4 @@ class KMeansARAPConfig(ComponentConfig):
     form: str = "distance"  # "distance": pairwise-distance preservation (true ARAP);
     #                         "reference": the reference's |displacement| comparison
     differentiable: bool = True  # False reproduces the reference (no gradient at all)
-    max_points: int = 256  # tool points per pair used (subsampled beyond this)
+    max_points: int = 256  # tool points per pair used (the first ones beyond this)
