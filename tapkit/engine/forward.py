@@ -1,0 +1,105 @@
+"""The forward pass of one training step (REFERENCE.md section 2.4, "Training correspondence").
+
+One pass for the whole batch: B x N rays of K samples in frame i are mapped to the canonical
+volume once, queried for colour and density once, and mapped to frame j once. Each network
+call sees [B, N * K, 3]: all the per-sample work is a handful of large 2-D GEMMs, and the
+per-frame work is done once per pair. Nothing here synchronises with the host.
+"""
+
+from __future__ import annotations
+
+import torch
+
+from tapkit.components.deformation import DeformationModel
+from tapkit.engine import render as R
+from tapkit.engine.batch import PairBatch, PairOutputs
+from tapkit.engine.config import RenderConfig
+
+
+def forward_pairs(
+    model: DeformationModel,
+    batch: PairBatch,
+    render: RenderConfig,
+    stratified: bool,
+    generator: torch.Generator | None = None,
+) -> PairOutputs:
+    """Map every point of the batch from frame i to frame j and render frame i's colour.
+
+    Steps (as the reference's ``compute_all_losses``):
+
+    1. K depths per ray (stratified within their bins when training), lifted to samples
+       x_i,k of frame i.
+    2. c_k = T_i(x_i,k); colour and density at c_k; compositing weights w_k along frame i's
+       ray.
+    3. x_j,k = T_j^-1(c_k). Samples whose mapped depth leaves [min_depth, max_depth] get
+       weight 0 for the correspondence (not renormalised, as the reference).
+    4. x_j = sum_k w_k x_j,k and x_i = sum_k w_k x_i,k (divided by sum(w) if
+       ``render.renormalize``); xy_j = project(x_j); in_range = xy_j inside the frame.
+    5. rgb = sum_k w_k c(c_k) with the unmasked weights (the reference renders colour before
+       the depth-range masking).
+
+    Compositing runs in fp32 under autocast: the bijection returns fp32 coordinates and the
+    field fp32 densities, whatever the GEMMs ran in.
+
+    Args:
+        model: the deformation model.
+        batch: the pairs (``height``/``width`` give the normalisation).
+        render: sample count, depth range, alpha and compositing options.
+        stratified: jitter the depths (training); False gives the nominal depths.
+        generator: random generator of the jitter, on the batch's device (None: global RNG).
+
+    Returns:
+        :class:`PairOutputs`; ``weights`` are the depth-range-masked weights used for the
+        correspondence (and by the distortion loss, as the reference).
+    """
+    xy_i = batch.xy_i
+    num_pairs, num_points = xy_i.shape[:2]
+    k = render.samples_per_ray
+    height, width = batch.height, batch.width
+    dtype = xy_i.dtype if xy_i.dtype in (torch.float32, torch.float64) else torch.float32
+
+    depths = R.ray_depths(
+        (num_pairs, num_points),
+        k,
+        render.min_depth,
+        render.max_depth,
+        stratified,
+        generator=generator,
+        device=xy_i.device,
+        dtype=dtype,
+    )
+    samples_i = R.lift(xy_i.to(dtype), depths, height, width)  # [B, N, K, 3]
+    flat_i = samples_i.reshape(num_pairs, num_points * k, 3)
+
+    canonical = model.to_canonical(flat_i, batch.frames_i)
+    colour, sigma = model.canonical_field(canonical)
+    samples_j = model.from_canonical(canonical, batch.frames_j)
+
+    canonical = canonical.reshape(num_pairs, num_points, k, 3)
+    samples_j = samples_j.reshape(num_pairs, num_points, k, 3)
+    colour = colour.reshape(num_pairs, num_points, k, 3)
+    sigma = sigma.reshape(num_pairs, num_points, k)
+
+    weights = R.render_weights(
+        sigma, render.alpha_uses_interval, k, render.min_depth, render.max_depth
+    )
+    rgb = R.composite(weights, colour.to(weights.dtype))
+
+    depth_j = samples_j[..., 2]
+    in_depth = (depth_j >= render.min_depth) & (depth_j <= render.max_depth)
+    weights = weights * in_depth.to(weights.dtype)
+    x_j = R.composite(weights, samples_j, renormalize=render.renormalize)
+    x_i = R.composite(weights, samples_i, renormalize=render.renormalize)
+    xy_j, _ = R.project(x_j, height, width)
+
+    return PairOutputs(
+        xy_j=xy_j,
+        x_i=x_i,
+        x_j=x_j,
+        in_range=R.in_frame(xy_j, height, width),
+        depths=depths,
+        weights=weights,
+        samples_j=samples_j,
+        canonical=canonical,
+        rgb=rgb,
+    )
