@@ -275,28 +275,35 @@ def _write_ffmpeg(
         "mp4",
         str(temp),
     ]
-    process = subprocess.Popen(command, stdin=subprocess.PIPE, stderr=subprocess.PIPE)
-    count = 0
-    try:
-        frame = first
-        while frame is not None:
-            process.stdin.write(np.ascontiguousarray(frame).tobytes())  # type: ignore[union-attr]
-            count += 1
-            frame = next(frames, None)
-            if frame is not None:
-                frame = _even_padded(_check_frame(frame, count, None))
-                if frame.shape != first.shape:
-                    raise TapkitError(f"video frame {count}: shape {frame.shape} != {first.shape}")
-        process.stdin.close()  # type: ignore[union-attr]
-    except BrokenPipeError:
-        pass  # ffmpeg died; its message is read below
-    except BaseException:
-        process.kill()
-        process.wait()
-        raise
-    stderr = process.stderr.read().decode(errors="replace")  # type: ignore[union-attr]
-    if process.wait() != 0:
-        raise TapkitError(f"ffmpeg failed writing {temp.name}: {stderr.strip()[-2000:]}")
+    # stderr goes to a file, not a pipe: a pipe nobody reads while frames are written could
+    # fill up and block ffmpeg, and with it this writer.
+    with tempfile.TemporaryFile() as log_file:
+        process = subprocess.Popen(command, stdin=subprocess.PIPE, stderr=log_file)
+        count = 0
+        try:
+            frame = first
+            while frame is not None:
+                process.stdin.write(np.ascontiguousarray(frame).tobytes())  # type: ignore[union-attr]
+                count += 1
+                frame = next(frames, None)
+                if frame is not None:
+                    frame = _even_padded(_check_frame(frame, count, None))
+                    if frame.shape != first.shape:
+                        raise TapkitError(
+                            f"video frame {count}: shape {frame.shape} != {first.shape}"
+                        )
+            process.stdin.close()  # type: ignore[union-attr]
+        except BrokenPipeError:
+            pass  # ffmpeg died; its message is read below
+        except BaseException:
+            process.kill()
+            process.wait()
+            raise
+        status = process.wait()
+        log_file.seek(0)
+        message = log_file.read().decode(errors="replace").strip()
+    if status != 0:
+        raise TapkitError(f"ffmpeg failed writing {temp.name}: {message[-2000:]}")
     return count, width, height
 
 

@@ -218,6 +218,18 @@ class TestCodec:
         )
         assert "h264" in probe.stderr and "yuv420p" in probe.stderr
 
+    def test_ffmpeg_failure_is_an_error_with_its_message(self, tmp_path, monkeypatch):
+        script = tmp_path / "bin" / "ffmpeg"
+        script.parent.mkdir()
+        script.write_text(
+            "#!/bin/sh\ncat > /dev/null\necho 'unknown encoder libx264' >&2\nexit 1\n"
+        )
+        script.chmod(0o755)
+        monkeypatch.setattr(video_module, "h264_encoder", lambda: f"ffmpeg:{script}")
+        with pytest.raises(TapkitError, match="unknown encoder libx264"):
+            write_video(tmp_path / "a.mp4", _clip()[0], 10)
+        assert not (tmp_path / "a.mp4").exists() and _leftovers(tmp_path) == []
+
     def test_failed_write_leaves_no_temp_and_keeps_the_old_file(self, tmp_path):
         target = tmp_path / "keep.mp4"
         target.write_bytes(b"old")
