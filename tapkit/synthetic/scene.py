@@ -60,6 +60,8 @@ _SMOKE_COLOUR = np.array([226.0, 220.0, 218.0], np.float32)
 _ENTER_SPEED = 18.0  # peak speed of an instrument entering or leaving, px/frame
 _SPECULAR_MASK_LEVEL = 0.04  # highlight fraction above which a pixel counts as specular
 _BLUR_STEP = 2.5  # px of instrument travel per motion-blur sample
+_TEXTURE_SCALE = 1.25  # tissue feature size relative to max(W, H)
+_SWEPT_POINTS = 5  # tissue points picked where instruments pass at other times
 
 
 @dataclass
@@ -727,7 +729,7 @@ class _TissueLayer:
     origin: np.ndarray  # canonical (x, y) of texture pixel (0, 0)
     light: tuple[Wave, Wave]  # slope of the mirror direction over time
     light0: np.ndarray  # [2] its mean
-    size: int  # max(Hc, Wc)
+    size: float  # texture feature size, px
 
     @classmethod
     def create(
@@ -736,18 +738,19 @@ class _TissueLayer:
         pad = 4
         origin = np.floor(lo) - pad
         tex_w, tex_h = (int(v) for v in np.ceil(hi) - origin + pad + 1)
-        albedo, relief = tissue_texture(rng, tex_h, tex_w)
-        size = max(cfg.width, cfg.height)
-        wet = 0.15 + 0.5 * fractal_noise(rng, tex_h, tex_w, 0.1 * size, 3)
+        # Feature sizes follow the frame, not the canonical extent (which grows with drift).
+        size = _TEXTURE_SCALE * max(cfg.width, cfg.height)
+        albedo, relief = tissue_texture(rng, tex_h, tex_w, size)
+        wet = 0.15 + 0.5 * fractal_noise(rng, tex_h, tex_w, 0.08 * size, 3)
         light = (Wave.random(rng, 0.12, 30.0, 80.0), Wave.random(rng, 0.12, 30.0, 80.0))
         return cls(
             albedo=albedo,
-            reliefs=specular_reliefs(relief) if cfg.specular else None,
+            reliefs=specular_reliefs(relief, size) if cfg.specular else None,
             wetness=np.clip(wet, 0, 1),
             origin=origin,
             light=light,
             light0=rng.uniform(-0.15, 0.15, 2),
-            size=max(tex_h, tex_w),
+            size=size,
         )
 
     def sample(self, image: np.ndarray, canonical: np.ndarray) -> np.ndarray:
@@ -936,6 +939,7 @@ def _select_tissue_points(
         rng.random(TISSUE_POINTS) < 0.6, 0, rng.integers(0, t_len, TISSUE_POINTS)
     )
     wanted = {int(t): int((query_frames == t).sum()) for t in np.unique(query_frames)}
+    swept = instrument_ids.any(0)
     chosen: list[np.ndarray] = []  # canonical positions
     min_dist = max(3.0, 0.05 * max(w, h))
     # First the planned query frames; if they run short, any frame, with a smaller spacing.
@@ -958,7 +962,14 @@ def _select_tissue_points(
             if corners is None:
                 continue
             corners = corners.reshape(-1, 2).astype(np.float64)
-            for idx in rng.permutation(len(corners)):
+            order = rng.permutation(len(corners))
+            if len(chosen) < _SWEPT_POINTS:
+                # A few points where an instrument passes at other times, so that tissue
+                # occlusion and disocclusion are exercised rather than left to chance.
+                ix = _pixel_index(corners[order])
+                in_sweep = order[swept[ix[:, 1], ix[:, 0]]][: _SWEPT_POINTS - len(chosen)]
+                order = np.concatenate([in_sweep, order[~np.isin(order, in_sweep)]])
+            for idx in order:
                 if need == 0 or len(chosen) >= TISSUE_POINTS:
                     break
                 xy = corners[idx] + rng.uniform(-0.4, 0.4, 2)

@@ -80,6 +80,7 @@ def vessel_map(
     width: int,
     num_trees: int,
     trunk_width: float,
+    step: float | None = None,
 ) -> np.ndarray:
     """Branching vessels drawn as random walks that split and thin out.
 
@@ -89,12 +90,13 @@ def vessel_map(
         width: output columns.
         num_trees: number of vessel trees (trunks).
         trunk_width: trunk thickness, px.
+        step: length of one random-walk segment, px (default 1.2 % of the larger side).
 
     Returns:
         float32 [height, width] opacity in [0, 1].
     """
     canvas = np.zeros((height, width), np.uint8)
-    step = max(2.0, 0.012 * max(height, width))
+    step = max(2.0, step or 0.012 * max(height, width))
     shift = 4  # cv2 sub-pixel bits, so thin vessels are smooth
     scale = float(1 << shift)
     stack = []
@@ -142,22 +144,23 @@ def vessel_map(
 
 
 def tissue_texture(
-    rng: np.random.Generator, height: int, width: int
+    rng: np.random.Generator, height: int, width: int, feature_size: float | None = None
 ) -> tuple[np.ndarray, np.ndarray]:
     """Canonical tissue: albedo with vessels and fat, and a relief used for shading and speculars.
 
-    Feature sizes are relative to ``max(height, width)`` so small test scenes look alike.
+    Feature sizes are relative to ``feature_size`` so small test scenes look alike.
 
     Args:
         rng: random source.
         height: canonical rows.
         width: canonical columns.
+        feature_size: reference length of the features, px (default ``max(height, width)``).
 
     Returns:
         albedo float32 [height, width, 3] RGB in 0..255 (diffuse shading baked in), and
         relief float32 [height, width] (arbitrary units, about unit std, smooth).
     """
-    size = max(height, width)
+    size = float(feature_size or max(height, width))
     # Relief: rounded lobes separated by creases (the zero set of a smooth noise), plus ripples.
     lobes = fractal_noise(rng, height, width, 0.4 * size, octaves=2, persistence=0.4)
     divide = fractal_noise(rng, height, width, 0.3 * size, octaves=2, persistence=0.35)
@@ -178,10 +181,10 @@ def tissue_texture(
     dark = np.clip(0.8 * crease + 0.3 * (1 - groove), 0.0, 1.0)[..., None]
     albedo = (1 - 0.7 * dark) * albedo + 0.7 * dark * _DEEP
 
-    capillaries = vessel_map(rng, height, width, num_trees=int(3 + size / 80), trunk_width=2.0)
-    vessels = vessel_map(
-        rng, height, width, num_trees=int(4 + size / 100), trunk_width=0.009 * size
-    )
+    cover = height * width / size**2  # more trees on a larger canvas
+    step = 0.012 * size
+    capillaries = vessel_map(rng, height, width, int((3 + size / 80) * cover), 2.0, step)
+    vessels = vessel_map(rng, height, width, int((4 + size / 100) * cover), 0.009 * size, step)
     cap_a = (0.5 * capillaries)[..., None]
     albedo = (1 - cap_a) * albedo + cap_a * _CAPILLARY
     ves_a = (0.8 * vessels)[..., None]
@@ -202,9 +205,9 @@ def tissue_texture(
 _SPECULAR_SCALES = ((0.028, 0.03, 1.0), (0.006, 0.004, 0.8))
 
 
-def specular_reliefs(relief: np.ndarray) -> list[np.ndarray]:
+def specular_reliefs(relief: np.ndarray, feature_size: float) -> list[np.ndarray]:
     """The canonical relief smoothed at each highlight scale (blurred once, warped per frame)."""
-    size = max(relief.shape)
+    size = feature_size
     return [
         cv2.GaussianBlur(relief, (0, 0), max(0.8, sigma * size)) for sigma, _, _ in _SPECULAR_SCALES
     ]
@@ -214,7 +217,7 @@ def specular_highlights(
     reliefs_frame: list[np.ndarray],
     wetness_frame: np.ndarray,
     light: np.ndarray,
-    size: int,
+    feature_size: float,
 ) -> np.ndarray:
     """Moist specular highlights where the surface slope mirrors the light into the camera.
 
@@ -226,12 +229,12 @@ def specular_highlights(
         reliefs_frame: float32 [H, W] per scale, ``specular_reliefs`` sampled in the frame.
         wetness_frame: float32 [H, W] in [0, 1], how glossy each surface point is.
         light: float [2] slope (d relief/dx, d relief/dy) that reflects the light to the camera.
-        size: ``max(canonical H, W)``, the scale the relief slopes are defined in.
+        feature_size: the ``tissue_texture`` feature size, which scales the relief slopes.
 
     Returns:
         float32 [H, W] highlight intensity in [0, 1].
     """
-    k = 0.06 * size / 8.0  # Sobel 3x3 sums 8 differences; match the albedo shading slope
+    k = 0.06 * feature_size / 8.0  # Sobel 3x3 sums 8 differences; match the albedo shading
     spec = np.zeros_like(wetness_frame)
     for smooth, (_, tol, gain) in zip(reliefs_frame, _SPECULAR_SCALES):
         gx = cv2.Sobel(smooth, cv2.CV_32F, 1, 0, ksize=3) * k - light[0]

@@ -263,19 +263,22 @@ class TestKnobs:
         for s in scenes:
             tools = s.group == 1
             assert (s.in_view[tools].any(1) & (~s.in_view[tools]).any(1)).any()
-            # Tools occlude tissue somewhere (in view, covered).
-            tissue = s.group == 0
-            assert (s.occluded[tissue] & s.in_view[tissue]).any() or s.tool_masks.any()
 
     def test_no_enter_exit_keeps_tips_in_view(self):
         s = generate_scene(SceneConfig(seed=1, enter_exit=False, fast_motion=0.0, **SMALL))
         jaws = np.isin(s.point_part % 4, (3, 0)) & (s.group == 1)  # jaw_a, jaw_b
         assert s.in_view[jaws].all()
 
-    def test_tools_occlude_tissue(self):
-        s = generate_scene(SceneConfig(seed=0, num_frames=20, width=96, height=80))
-        tissue = s.group == 0
-        assert (s.occluded[tissue] & s.in_view[tissue]).any()
+    def test_tools_occlude_tissue(self, scenes):
+        for s in scenes:
+            tissue = s.group == 0
+            assert (s.occluded[tissue] & s.in_view[tissue]).any(1).sum() >= 1
+            # And dense: some tissue pixels of frame 0 are hidden by a tool in a later frame.
+            flow, valid = s.flow(0, s.num_frames - 1)
+            _, h, w, _ = s.frames.shape
+            target = nearest(np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1) + flow)
+            inside = (target >= 0).all(-1) & (target[..., 0] < w) & (target[..., 1] < h)
+            assert (~valid & inside & (s.part_ids[0] == 0)).any()
 
     def test_fast_motion_default_size(self):
         """Fast phases move instruments by more than 10 px a frame at 320x256, with blur."""
