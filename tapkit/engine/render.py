@@ -31,14 +31,18 @@ def normalize_coords(xy: torch.Tensor, height: int, width: int) -> torch.Tensor:
     Returns:
         float [..., 2], ``2 xy / (size - 1) - 1``.
     """
-    scale = xy.new_tensor([2.0 / (width - 1), 2.0 / (height - 1)])
-    return xy * scale - 1.0
+    # Per-column Python scalars: a small tensor of scales would be a host-to-device copy.
+    return torch.stack(
+        [xy[..., 0] * (2.0 / (width - 1)) - 1.0, xy[..., 1] * (2.0 / (height - 1)) - 1.0], -1
+    )
 
 
 def denormalize_coords(xy_n: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """Normalised coordinates -> pixels; the inverse of :func:`normalize_coords`."""
-    scale = xy_n.new_tensor([(width - 1) / 2.0, (height - 1) / 2.0])
-    return (xy_n + 1.0) * scale
+    return torch.stack(
+        [(xy_n[..., 0] + 1.0) * ((width - 1) / 2.0), (xy_n[..., 1] + 1.0) * ((height - 1) / 2.0)],
+        -1,
+    )
 
 
 def nominal_depths(

@@ -80,7 +80,9 @@ def kmeans(
     validf = valid.to(features.dtype)[..., None]
     count = validf.sum(dim=1).clamp_min(1.0)  # [B, 1]
     mean = (features * validf).sum(dim=1) / count  # [B, D]
-    neg_inf = torch.tensor(-math.inf, dtype=features.dtype, device=features.device)
+    # A fill, not torch.tensor(...): a Python scalar copied to the GPU would synchronise.
+    neg_inf = features.new_full((), -math.inf)
+    cluster_ids = torch.arange(clusters, device=features.device)
 
     def farthest(distance: torch.Tensor) -> torch.Tensor:
         idx = torch.where(valid, distance, neg_inf).argmax(dim=1)  # [B]
@@ -97,9 +99,8 @@ def kmeans(
         return torch.cdist(features, c, compute_mode="donot_use_mm_for_euclid_dist").argmin(-1)
 
     for _ in range(iterations):
-        onehot = torch.nn.functional.one_hot(assign(centres), clusters).to(features.dtype)
-        onehot = onehot * validf  # [B, P, K]
-        sizes = onehot.sum(dim=1)[..., None]  # [B, K, 1]
+        onehot = (assign(centres)[..., None] == cluster_ids).to(features.dtype) * validf
+        sizes = onehot.sum(dim=1)[..., None]  # [B, K, 1]; onehot is [B, P, K]
         sums = onehot.transpose(1, 2) @ features  # [B, K, D]
         centres = torch.where(sizes > 0, sums / sizes.clamp_min(1.0), centres)
     return torch.where(valid, assign(centres), 0)
