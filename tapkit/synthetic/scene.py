@@ -199,23 +199,23 @@ class TissueMotion:
         dx = np.zeros_like(ux)
         dy = np.zeros_like(ux)
         jac = [np.zeros_like(ux) for _ in range(4)] if jacobian else None
+        cx, cy = ux - self.centre[0], uy - self.centre[1]
+        tmp = np.empty_like(ux)
         for k, amp_wave in enumerate(self.wave_amps):
             amp = float(amp_wave(t))
             (kx, ky), (ex, ey) = self.wave_vectors[k], self.wave_dirs[k]
             # Phase in float64 about the centre (|phase| < ~15 rad), trig in float32: ~35x
             # faster than float64 trig here, and the displacement stays exact to ~1e-5 px.
-            phase = kx * (ux - self.centre[0]) + ky * (uy - self.centre[1]) + self.wave_phases[k]
-            phase = phase.astype(np.float32)
-            sine = amp * np.sin(phase).astype(np.float64)
-            dx += ex * sine
-            dy += ey * sine
+            phase = (kx * cx + ky * cy + self.wave_phases[k]).astype(np.float32)
+            tmp[...] = np.sin(phase)
+            dx += (amp * ex) * tmp
+            dy += (amp * ey) * tmp
             if jac is not None:
-                cosine = amp * np.cos(phase).astype(np.float64)
-                cx, cy = ex * cosine, ey * cosine
-                jac[0] += kx * cx
-                jac[1] += ky * cx
-                jac[2] += kx * cy
-                jac[3] += ky * cy
+                tmp[...] = np.cos(phase)
+                jac[0] += (amp * ex * kx) * tmp
+                jac[1] += (amp * ex * ky) * tmp
+                jac[2] += (amp * ey * kx) * tmp
+                jac[3] += (amp * ey * ky) * tmp
         rx = ux - self.breath_centre[0]
         ry = uy - self.breath_centre[1]
         inv_s2 = 1.0 / self.breath_sigma**2
