@@ -115,31 +115,32 @@ def chain_sweep(
         raise ValueError(f"chaining needs the direct flow {start} -> {start + step}")
     accumulated = np.array(first.flow, dtype=np.float32)
     valid = first.cycle_valid.copy()
-    threshold = float(config.chain_rgb_threshold)
+    # Compare squared distances: the same test without a square root per pixel.
+    threshold_sq = float(config.chain_rgb_threshold) ** 2
     j = start + step
     while True:
         pair = direct(start, j)
         if pair is not None:
             direct_valid = pair.cycle_valid | pair.occluded_reliable
-            accumulated[direct_valid] = pair.flow[direct_valid]
+            np.copyto(accumulated, pair.flow, where=direct_valid[..., None])
         target = grid + accumulated
-        rgb_j = sample(frames[j].astype(np.float32) / 255.0, target)
-        valid &= np.linalg.norm(rgb_i - rgb_j, axis=-1) < threshold
+        difference = rgb_i - sample(frames[j].astype(np.float32) / 255.0, target)
+        valid &= np.einsum("hwc,hwc->hw", difference, difference) < threshold_sq
         valid &= inside(target, height, width)
         if config.appearance_check:
             valid &= appearance_consistent(frames[start], frames[j], accumulated, config)
         if pair is not None:
-            valid[pair.cycle_valid] = True
-            valid[pair.occluded_reliable] = False
+            valid |= pair.cycle_valid
+            valid &= ~pair.occluded_reliable
             replaced = valid & ~direct_valid
         else:
             replaced = np.ones((height, width), bool)
-        yield j, ChainedFlow(valid.copy(), replaced, accumulated[replaced].copy())
+        yield j, ChainedFlow(valid.copy(), replaced, accumulated[replaced])
         if j == stop:
             return
         adjacent = direct(j, j + step)
         if adjacent is None:
             raise ValueError(f"chaining needs the direct flow {j} -> {j + step}")
-        accumulated = accumulated + sample(adjacent.flow, target)
+        accumulated += sample(adjacent.flow, target)
         valid &= sample(adjacent.cycle_valid.astype(np.float32), target) > _ALL_ONES
         j += step

@@ -42,7 +42,12 @@ def sample(field: np.ndarray, positions: np.ndarray) -> np.ndarray:
 def inside(positions: np.ndarray, height: int, width: int) -> np.ndarray:
     """bool [h, w]: positions within the frame's pixel centres, [0, W-1] x [0, H-1]."""
     x, y = positions[..., 0], positions[..., 1]
-    return (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
+    # Chained comparisons in place: this runs once per chaining step on every pixel.
+    out = x >= 0
+    out &= x <= width - 1
+    out &= y >= 0
+    out &= y <= height - 1
+    return out
 
 
 def sample_points(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
