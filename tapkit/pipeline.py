@@ -153,6 +153,11 @@ def _score(clip: Clip, tracks: Tracks, cfg: DictConfig) -> dict[str, Any]:
     truth = clip.truth
     assert truth is not None
     protocol = str(cfg.eval.protocol)
+    labelled = truth.labelled
+    if protocol == "surgmotion_paper":
+        # The paper's script drops ground truth written as (-1, -1) (out of view); readers
+        # turn those into NaN positions, so drop the entries without a position here.
+        labelled = labelled & np.isfinite(truth.tracks.xy).all(axis=-1)
     scores = score_tracks(
         tracks.xy,
         tracks.occluded,
@@ -162,7 +167,7 @@ def _score(clip: Clip, tracks: Tracks, cfg: DictConfig) -> dict[str, Any]:
         (clip.width, clip.height),
         group=truth.queries.group,
         protocol=protocol,
-        labelled=truth.labelled,
+        labelled=labelled,
         oob_rule=str(cfg.eval.oob_rule) if protocol == "surgmotion_paper" else None,
         include_temporal_coherence=bool(cfg.eval.temporal_coherence),
     )
