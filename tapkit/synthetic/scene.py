@@ -14,9 +14,15 @@ on tissue pixels and a composition of the part similarities on instrument pixels
 interpolation anywhere. Instrument motion blur averages sub-frame renders of the instruments only;
 masks, ids, points and flows refer to the centre of the exposure.
 
-Default scene (40 frames, 320x256, 2 instruments, 'medium'): about 0.6 s to generate on 2 CPU
-cores (measured December 2026, numpy 2.4 / OpenCV 5.1; flows are computed lazily, about 6 ms
-per frame pair).
+Exactness: tissue positions and flows are exact to about 1e-5 px (float32 trigonometry and
+float32 storage of the inverse warp); instrument flows are affine per part, exact to float32
+rounding. Rendering samples the texture with ``cv2.remap`` (1/32 px interpolation grid).
+
+Speed (default scene: 40 frames, 320x256, two instruments, 'medium'; single-threaded numpy):
+1.0-1.4 s of CPU time in a warm process, 2.0-2.1 s in a fresh one; 4.2-4.7 s of wall time on
+the project's 2-core machine while other jobs kept its load average near 7.5 (measured December
+2026, numpy 2.4, OpenCV 5.1). Flows are computed on demand, about 12 ms of CPU per frame pair;
+``forward_flows`` caches the consecutive ones.
 """
 
 from __future__ import annotations
