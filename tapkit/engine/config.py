@@ -55,7 +55,13 @@ class LossConfig:
     long_term: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0.0))  # long-range matches
     match_fraction: float = 0.25  # share of each pair's points taken from matches (SM: 64/256)
     flow_validity: str = "and"  # "and": loader validity AND in range; "or": the reference bug
-    mask_loss: str = "distance"  # "distance": signed-distance field, symmetric; "reference"
+    mask_loss: str = "distance"  # "distance": signed-distance field; "reference": the
+    #                               reference's one-sided bilinear MSE on the binary mask
+    mask_tissue_weight: float = 0.0  # distance loss: weight of keeping tissue points off the
+    #                                  tools (0 = one-sided: tissue a tool occludes in frame j
+    #                                  legitimately projects onto it)
+    mask_margin: float = 0.0  # distance loss: how far inside the tool (normalised units) a
+    #                           tool point must land
     drop_max: bool = True  # robust L1 drops the largest residual (reference quantile=1)
 
 
@@ -72,14 +78,24 @@ class TrainConfig:
     lr_decay: float = 0.5  # StepLR factor
     lr_decay_every: float = 0.2  # fraction of steps between decays (reference 20k of 100k)
     start_interval: int = 20  # the pair-interval curriculum starts at this max |i - j|
-    interval_growth: float = 2e-5  # ... and grows by this per step (reference 1/2000)
+    interval_growth: float = 5e-4  # ... and grows by this per step (reference 1/2000)
     adjacent_share: float = 0.5  # weight given to each adjacent frame before renormalising
     count_map_sampling: bool = True  # favour pixels with few valid correspondences
+    tool_point_share: float = 0.0  # share of each pair's flow points drawn on tool pixels
+    #                                (reference 0: tools get points only by their area)
+    match_min_score: float = 0.0  # matches with a lower score are not used (SM LoFTR: 0.5)
+    match_decay: bool = False  # match points get the pair's interval decay (reference: yes,
+    #                            which mutes the long-term loss where it matters, REFERENCE 7.7)
+    preload_max_mb: int = 3072  # preload flows (torch, in RAM) when they fit; else load lazily
+    lazy_cache_pairs: int = 256  # frame pairs kept in memory when loading lazily
     grad_clip: float = 0.0  # global-norm gradient clipping (0 = off)
     precision: str = "32-true"  # Lightning precision: "32-true" or "bf16-mixed"
     tf32: bool = True  # allow TF32 matmuls on CUDA (the reference's torch 1.10 did)
     nan_policy: str = "skip"  # "skip" the step and log it, or "stop" with a clear error
     checkpoint_every: int = 1000  # steps between checkpoints (resume source)
+    resume: bool = True  # continue from <run dir>/checkpoints/last.ckpt when it exists
+    resume_from: str | None = None  # or from this checkpoint file / run dir (weights-only load)
     log_every: int = 50  # steps between logged scalars
     seed: int = 1234  # the run's seed
-    num_workers: int = 0  # DataLoader workers (the sampler is cheap: 0 keeps it in-process)
+    num_workers: int = 0  # DataLoader workers (the sampler is cheap: 0 keeps it in-process;
+    #                       batches are a pure function of (seed, rank, batch index) either way)

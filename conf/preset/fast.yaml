@@ -1,0 +1,29 @@
+# @package _global_
+# CPU-sized (the default preset): the 40-frame 320x256 demo runs end to end (preprocessing,
+# training, inference) in under 10 minutes on 2 CPU cores (docs/results.md has the measured
+# time). Widths 128, 8 pairs x 128 points x 16 samples, bf16 autocast (AMX on recent Xeons).
+#   python -m tapkit +method=surgmotion flow=dis matcher=sift mask=files
+#   python -m tapkit +method=omnimotion
+preprocess:
+  matcher_pairs: budget
+  match_budget: 400
+train:
+  steps: 1500
+  pairs_per_step: 8
+  points_per_pair: 128
+  start_interval: 8
+  interval_growth: 0.02      # reaches the 40-frame demo's 39 frames at step 1550
+  precision: bf16-mixed
+  checkpoint_every: 250
+  log_every: 25
+render:
+  samples_per_ray: 16
+loss:
+  scene_flow_points: 32      # N / 4
+deformation:                 # realnvp sizes
+  coupling_hidden: 128
+  pe_proj_dim: 128
+  code_dim: 64
+  code_hidden: 128
+  affine_hidden: 128
+  field_hidden: 128

@@ -1,0 +1,276 @@
+"""Test-time optimisation as a tracker (component ``tracker=tto``): OmniMotion and SurgMotion.
+
+:meth:`TTOTracker.track` runs the whole method on the run's clip:
+
+1. the cached supervision (``context.supervision()``: flows, matches, tool masks);
+2. the deformation model and rigidity prior, built through ``context.build`` (the one place
+   components are instantiated) after seeding everything with ``train.seed``;
+3. Lightning training (:class:`~tapkit.engine.module.TTOModule` on
+   :class:`~tapkit.engine.data.PairDataModule`) for ``train.steps`` steps, with the
+   ``trainer`` node's accelerator / devices / strategy / precision, checkpoints every
+   ``train.checkpoint_every`` steps into ``<run dir>/checkpoints`` (``last.ckpt``), CSV logs
+   (and TensorBoard when installed) into ``<run dir>/logs``;
+4. inference of the queries (:func:`~tapkit.engine.inference.track_points`).
+
+Resume: when ``<run dir>/checkpoints/last.ckpt`` exists (or ``train.resume_from`` names a
+checkpoint or run dir), training continues from it, and, because every random draw of a step
+is a function of (seed, rank, step), the final tracks equal those of an uninterrupted run
+(on the CPU, bit for bit). A checkpoint made with a different configuration is refused. A
+finished run resumed is not trained again: only inference runs. Checkpoints are loaded with
+``weights_only=True``.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+from dataclasses import asdict
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+from omegaconf import DictConfig, OmegaConf
+
+from tapkit.builtin.config import TTOConfig
+from tapkit.components.tracker import Tracker
+from tapkit.engine.config import LossConfig, RenderConfig, TrainConfig
+from tapkit.errors import ConfigError
+from tapkit.types import Queries, Tracks
+
+if TYPE_CHECKING:
+    from tapkit.run import RunContext
+
+log = logging.getLogger(__name__)
+
+#: Trainer options the ``trainer`` config node may set (anything else is a config error).
+TRAINER_KEYS = ("accelerator", "devices", "strategy", "num_nodes", "precision")
+
+
+def node_to(dataclass_type: type, node: Any) -> Any:
+    """A config node (DictConfig, dict, dataclass or None) as ``dataclass_type``, validated."""
+    if node is None:
+        return dataclass_type()
+    if isinstance(node, dataclass_type):
+        return node
+    merged = OmegaConf.merge(OmegaConf.structured(dataclass_type), node)
+    return OmegaConf.to_object(merged)
+
+
+def configs_of(cfg: DictConfig) -> tuple[TrainConfig, LossConfig, RenderConfig]:
+    """The ``train``, ``loss`` and ``render`` nodes as dataclasses."""
+    return (
+        node_to(TrainConfig, cfg.get("train")),
+        node_to(LossConfig, cfg.get("loss")),
+        node_to(RenderConfig, cfg.get("render")),
+    )
+
+
+def fingerprint(cfg: DictConfig, train: TrainConfig, loss: LossConfig, render: RenderConfig,
+                num_frames: int, height: int, width: int) -> str:
+    """A hash of everything a checkpoint's training depends on (not the options that only
+    affect logging, checkpoint frequency or resuming)."""
+    train_part = {k: v for k, v in asdict(train).items()
+                  if k not in ("checkpoint_every", "log_every", "resume", "resume_from",
+                               "num_workers", "preload_max_mb", "lazy_cache_pairs")}
+    parts = {
+        "train": train_part, "loss": asdict(loss), "render": asdict(render),
+        "deformation": _plain(cfg.get("deformation")), "rigidity": _plain(cfg.get("rigidity")),
+        "flow": _plain(cfg.get("flow")), "matcher": _plain(cfg.get("matcher")),
+        "mask": _plain(cfg.get("mask")), "preprocess": _plain(cfg.get("preprocess")),
+        "clip": [num_frames, height, width],
+    }
+    text = json.dumps(parts, sort_keys=True, default=str)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def _plain(node: Any) -> Any:
+    if isinstance(node, DictConfig):
+        return OmegaConf.to_container(node, resolve=True)
+    return node
+
+
+def trainer_options(cfg: DictConfig, device: str, train: TrainConfig) -> dict[str, Any]:
+    """Keyword arguments for ``lightning.Trainer`` from the ``trainer`` node.
+
+    Without a ``trainer`` node (or with ``accelerator: auto``) the run's resolved device
+    decides. ``precision`` defaults to ``train.precision``.
+    """
+    node = _plain(cfg.get("trainer")) or {}
+    unknown = sorted(set(node) - set(TRAINER_KEYS))
+    if unknown:
+        raise ConfigError(
+            f"trainer has no option(s) {', '.join(unknown)}",
+            hint=f"the trainer options are: {', '.join(TRAINER_KEYS)}",
+        )
+    options = {"accelerator": "auto", "devices": 1, "strategy": "auto", "num_nodes": 1,
+               "precision": train.precision}
+    options.update({k: v for k, v in node.items() if v is not None})
+    if options["accelerator"] == "auto":
+        options["accelerator"] = "gpu" if device.startswith("cuda") else "cpu"
+        if device.startswith("cuda:") and options["devices"] == 1:
+            options["devices"] = [int(device.split(":")[1])]
+    elif options["accelerator"] == "cpu" and device.startswith("cuda"):
+        log.warning("trainer=cpu: training on the CPU although %s is available (use "
+                    "trainer=gpu)", device)
+    return options
+
+
+def find_resume_checkpoint(run_dir: Path, train: TrainConfig) -> Path | None:
+    """The checkpoint to resume from: ``train.resume_from`` (a file or a run dir), else
+    ``<run dir>/checkpoints/last.ckpt`` when ``train.resume``; None to start fresh."""
+    if train.resume_from:
+        path = Path(str(train.resume_from)).expanduser()
+        if path.is_dir():
+            path = path / "checkpoints" / "last.ckpt"
+        if not path.is_file():
+            raise ConfigError(f"train.resume_from: no checkpoint at {path}")
+        return path
+    last = run_dir / "checkpoints" / "last.ckpt"
+    return last if train.resume and last.is_file() else None
+
+
+def check_checkpoint(path: Path, expected: str) -> None:
+    """Refuse a checkpoint made with a different configuration (weights-only load)."""
+    import torch
+
+    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    found = checkpoint.get("tapkit", {}).get("fingerprint")
+    if found != expected:
+        raise ConfigError(
+            f"{path} was made with a different configuration (fingerprint {found}, this run "
+            f"{expected}): cannot resume from it",
+            hint="use a new run dir (hydra.run.dir=...), delete the checkpoints folder, or set "
+            "train.resume=false",
+        )
+
+
+class TTOTracker(Tracker):
+    """Test-time optimisation of a quasi-3-D canonical volume, then point tracking.
+
+    Args:
+        config: :class:`~tapkit.builtin.config.TTOConfig` (occlusion threshold, query batch).
+    """
+
+    def __init__(self, config: TTOConfig) -> None:
+        super().__init__(config)
+        #: Extra Lightning callbacks for the next :meth:`track` (tests use it to interrupt).
+        self.callbacks: list[Any] = []
+        #: The trained module of the last :meth:`track` (for inspection and tests).
+        self.module: Any = None
+
+    def track(self, context: RunContext, queries: Queries) -> Tracks:
+        """Train on ``context.clip`` and track ``queries`` (working-resolution pixels)."""
+        import torch
+
+        train, loss, render = configs_of(context.cfg)
+        supervision = context.supervision()
+        module = self.fit(context, supervision, train, loss, render)
+        model = module.model.to(context.device).eval()
+        with context.timer.stage("inference"), torch.no_grad():
+            xy, score = self._infer(model, queries, supervision, render, context.device)
+        occluded = score > self.config.occlusion_threshold
+        return Tracks(xy=xy, occluded=occluded, occlusion_score=score)
+
+    def _infer(self, model, queries: Queries, supervision, render: RenderConfig, device: str):
+        import torch
+
+        from tapkit.engine.inference import track_points
+
+        if len(queries) == 0:
+            t = int(supervision.num_frames)
+            return np.zeros((0, t, 2), np.float32), np.zeros((0, t), np.float32)
+        xy, score = track_points(
+            model,
+            torch.as_tensor(queries.xy, dtype=torch.float32, device=device),
+            torch.as_tensor(queries.t, dtype=torch.long, device=device),
+            int(supervision.num_frames), int(supervision.height), int(supervision.width),
+            render, occlusion_threshold=self.config.occlusion_threshold,
+            batch_size=int(self.config.query_batch),
+        )
+        return xy.cpu().numpy(), score.cpu().numpy()
+
+    def fit(self, context: RunContext, supervision: Any, train: TrainConfig, loss: LossConfig,
+            render: RenderConfig) -> Any:
+        """Build the model and train it (or resume), returning the trained TTOModule."""
+        import lightning as L
+        import torch
+
+        from tapkit.engine.data import PairDataModule
+        from tapkit.engine.module import TTOModule
+        from tapkit.engine.sampling import PairSampler
+
+        options = trainer_options(context.cfg, context.device, train)
+        if train.tf32 and options["accelerator"] in ("gpu", "cuda"):
+            torch.set_float32_matmul_precision("high")
+        num_frames = int(supervision.num_frames)
+        L.seed_everything(train.seed, workers=True, verbose=False)
+
+        # context.build records each component's describe() in context.components.
+        model = context.build("deformation", num_frames=num_frames)
+        rigidity = context.build("rigidity")
+        frames = context.clip.frames
+        stamp = fingerprint(context.cfg, train, loss, render, num_frames,
+                            int(supervision.height), int(supervision.width))
+        with context.timer.stage("train_setup"):
+            sampler = PairSampler(supervision, frames, train, loss)
+        datamodule = PairDataModule(sampler, num_workers=train.num_workers)
+        module = TTOModule(model, rigidity, train, loss, render, fingerprint=stamp)
+        self.module = module
+
+        run_dir = Path(context.run_dir)
+        ckpt_path = find_resume_checkpoint(run_dir, train)
+        if ckpt_path is not None:
+            check_checkpoint(ckpt_path, stamp)
+            log.info("resuming from %s", ckpt_path)
+
+        trainer = L.Trainer(
+            **options,
+            max_steps=int(train.steps),
+            max_epochs=-1,
+            logger=self._loggers(run_dir),
+            callbacks=[self._checkpointing(run_dir, train), *self.callbacks],
+            log_every_n_steps=max(1, int(train.log_every)),
+            enable_progress_bar=bool(context.cfg.get("progress", True)),
+            enable_model_summary=False,
+            num_sanity_val_steps=0,
+            limit_val_batches=0,
+            gradient_clip_val=float(train.grad_clip) if train.grad_clip > 0 else None,
+            gradient_clip_algorithm="norm",
+            deterministic=False,
+            default_root_dir=str(run_dir),
+        )
+        with context.timer.stage("train"):
+            trainer.fit(module, datamodule=datamodule,
+                        ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
+        if module.nan_skipped:
+            log.warning("%d training steps were skipped for a non-finite loss",
+                        module.nan_skipped)
+        return module
+
+    @staticmethod
+    def _checkpointing(run_dir: Path, train: TrainConfig) -> Any:
+        from lightning.pytorch.callbacks import ModelCheckpoint
+
+        return ModelCheckpoint(
+            dirpath=str(run_dir / "checkpoints"),
+            every_n_train_steps=max(1, int(train.checkpoint_every)),
+            save_top_k=0,  # only last.ckpt: the resume source
+            save_last=True,
+            enable_version_counter=False,
+        )
+
+    @staticmethod
+    def _loggers(run_dir: Path) -> list[Any]:
+        from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
+
+        loggers: list[Any] = [CSVLogger(str(run_dir), name="logs", version="")]
+        try:
+            import tensorboard  # noqa: F401
+        except ImportError:
+            return loggers
+        loggers.append(TensorBoardLogger(str(run_dir), name="logs", version="tensorboard"))
+        return loggers
+
+    def describe(self) -> dict[str, Any]:
+        return {"name": self.config.name, "occlusion_threshold": self.config.occlusion_threshold}
