@@ -32,7 +32,7 @@ from tapkit.synthetic.scene import SceneConfig, SyntheticScene, generate_scene
 
 __all__ = ["GENERATOR_VERSION", "config_hash", "ensure_demo", "write_surgicalmotion"]
 
-GENERATOR_VERSION = "1"  # bump when the same config renders differently
+GENERATOR_VERSION = "2"  # bump when the same config renders differently
 MANIFEST = "synthetic.json"
 JPEG_QUALITY = 95
 
