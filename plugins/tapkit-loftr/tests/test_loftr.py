@@ -265,3 +265,15 @@ class TestPlugin:
     def test_readme_names_the_default_file(self):
         readme = (Path(__file__).parents[1] / "README.md").read_text()
         assert "loftr_outdoor.ckpt" in readme
+
+
+def test_every_config_field_is_commented():
+    import dataclasses
+    import inspect
+
+    import tapkit_loftr.config as module
+
+    lines = inspect.getsource(module).splitlines()
+    for field in dataclasses.fields(LoFTRConfig):
+        line = next(line for line in lines if line.strip().startswith(f"{field.name}:"))
+        assert "#" in line or field.name == "name", field.name

@@ -420,3 +420,15 @@ class TestPlugin:
     def test_readme_names_the_default_files(self):
         readme = (Path(__file__).parents[1] / "README.md").read_text()
         assert "medsam_vit_b.pth" in readme and "sam_vit_b_01ec64.pth" in readme
+
+
+def test_every_config_field_is_commented():
+    import dataclasses
+    import inspect
+
+    import tapkit_sam.config as module
+
+    lines = inspect.getsource(module).splitlines()
+    for field in dataclasses.fields(SAMConfig):
+        line = next(line for line in lines if line.strip().startswith(f"{field.name}:"))
+        assert "#" in line or field.name == "name", field.name
