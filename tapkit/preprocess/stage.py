@@ -129,19 +129,46 @@ def preprocess(
         flow_dir,
     )
 
+    timings: dict[str, float] = {}
+    computed: dict[str, int] = {}
+
+    mark = time.perf_counter()
     tool_masks = _masks_stage(clip, masks, clip_dir, frames.shape[:3])
-    _direct_stage(frames, flow, schedule, store, config, progress)
+    timings["masks"] = time.perf_counter() - mark
+
+    mark = time.perf_counter()
+    computed["flow_pairs"], timings["flow_supervisor"] = _direct_stage(
+        frames, flow, schedule, store, config, progress
+    )
+    timings["flow"] = time.perf_counter() - mark
+
+    mark = time.perf_counter()
+    computed["chain_pairs"] = 0
     if config.chain and num_frames > 1:
-        _chain_stage(frames, schedule, store, config, progress)
+        computed["chain_pairs"] = _chain_stage(frames, schedule, store, config, progress)
+    timings["chain"] = time.perf_counter() - mark
+
+    mark = time.perf_counter()
     _counts_stage(schedule, store, config)
+    timings["counts"] = time.perf_counter() - mark
+
+    mark = time.perf_counter()
     match_dir = None
+    computed["match_pairs"] = 0
     if matcher is not None:
-        match_dir = _match_stage(frames, matcher, store, schedule, config, progress)
+        match_dir, computed["match_pairs"] = _match_stage(
+            frames, matcher, store, schedule, config, progress
+        )
+    timings["matches"] = time.perf_counter() - mark
 
     _write_manifest(store, flow_document, clip, frames.shape, schedule, config, complete=True)
     components = {"flow": _describe(flow), "matcher": _describe(matcher), "mask": _describe(masks)}
-    log.info("preprocess %s: done in %.1f s", clip.name, time.perf_counter() - started)
-    return Supervision(flow_dir, match_dir, tool_masks, components)
+    timings["total"] = time.perf_counter() - started
+    log.info("preprocess %s: done in %.1f s", clip.name, timings["total"])
+    supervision = Supervision(flow_dir, match_dir, tool_masks, components)
+    supervision.timings = timings
+    supervision.computed = computed
+    return supervision
 
 
 def _write_manifest(
@@ -210,7 +237,8 @@ def _direct_stage(
     store: c.FlowCache,
     config: PreprocessConfig,
     progress: bool,
-) -> None:
+) -> tuple[int, float]:
+    """Compute the missing direct flows; returns (pairs computed, seconds in the supervisor)."""
     import torch
 
     units = schedule.unordered_direct()
@@ -221,9 +249,10 @@ def _direct_stage(
     ]
     total = 2 * len(units)
     if not todo:
-        return
+        return 0, 0.0
     per_batch = max(1, int(config.batch_pairs) // 2)
     started = time.perf_counter()
+    in_supervisor = 0.0
     with _progress(total, total - 2 * len(todo), "flow", progress) as bar:
         for start in range(0, len(todo), per_batch):
             batch = todo[start : start + per_batch]
@@ -231,9 +260,11 @@ def _direct_stage(
             targets = [j for _, j in batch] + [i for i, _ in batch]
             images_i = torch.from_numpy(frames[sources]).to(flow.device)
             images_j = torch.from_numpy(frames[targets]).to(flow.device)
+            mark = time.perf_counter()
             with torch.no_grad():
                 out = flow(images_i, images_j)
             flows = _flow_to_numpy(out, len(sources), frames.shape[1:3])
+            in_supervisor += time.perf_counter() - mark
             for k, (i, j) in enumerate(batch):
                 forward, backward = flows[k], flows[k + len(batch)]
                 interval = abs(i - j)
@@ -250,6 +281,7 @@ def _direct_stage(
         elapsed,
         1e3 * elapsed / max(1, 2 * len(todo)),
     )
+    return 2 * len(todo), in_supervisor
 
 
 def _flow_to_numpy(out: Any, count: int, size: tuple[int, int]) -> np.ndarray:
@@ -304,7 +336,8 @@ def _chain_stage(
     store: c.FlowCache,
     config: PreprocessConfig,
     progress: bool,
-) -> None:
+) -> int:
+    """Run the chaining sweeps that have missing pairs; returns the pairs written."""
     num_frames = schedule.num_frames
     longest = schedule.max_interval
     sweeps = []
@@ -319,7 +352,7 @@ def _chain_stage(
     total = sum(s[3] for s in sweeps)
     remaining = sum(len(s[4]) for s in sweeps)
     if remaining == 0:
-        return
+        return 0
     reader = _DirectReader(store, schedule.direct, size=2 * min(longest, 64) + 4)
     started = time.perf_counter()
     with _progress(total, total - remaining, "chain", progress) as bar:
@@ -332,6 +365,7 @@ def _chain_stage(
                     store.write_chain(i, j, chained)
                     bar.update(1)
     log.info("chaining: %d pairs in %.1f s", remaining, time.perf_counter() - started)
+    return remaining
 
 
 def _counts_stage(schedule: FlowSchedule, store: c.FlowCache, config: PreprocessConfig) -> None:
@@ -366,7 +400,8 @@ def _match_stage(
     schedule: FlowSchedule,
     config: PreprocessConfig,
     progress: bool,
-) -> Path:
+) -> tuple[Path, int]:
+    """Match the missing pairs; returns the match folder and the pairs matched."""
     document = c.match_key_document(matcher, config)
     match_dir = store.root / f"matches-{c.key_of(document)}"
     pairs = match_schedule(schedule.num_frames, config)
@@ -380,7 +415,7 @@ def _match_stage(
     )
     todo = [p for p in pairs if not _done(match_dir / c.pair_name(*p))]
     if not todo:
-        return match_dir
+        return match_dir, 0
     # The flow check reads the pair's final flow through the same code the trainer uses.
     flows = Supervision(store.root, None, None, {})
     started = time.perf_counter()
@@ -405,4 +440,4 @@ def _match_stage(
         kept,
         dropped,
     )
-    return match_dir
+    return match_dir, len(todo)

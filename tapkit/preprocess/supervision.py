@@ -66,6 +66,11 @@ class Supervision:
         components: ``describe()`` of the components that ran, by kind (``flow``,
             ``matcher``, ``mask``); ``{"name": "none"}`` for an absent one.
         cache_dir: the flow folder of the cache (:mod:`tapkit.preprocess.cache`).
+        timings: seconds spent by the :func:`~tapkit.preprocess.preprocess` call that built
+            it, per stage (``masks``, ``flow`` with ``flow_supervisor`` inside it, ``chain``,
+            ``counts``, ``matches``, ``total``); near zero for a cache hit.
+        computed: pairs computed by that call (``flow_pairs``, ``chain_pairs``,
+            ``match_pairs``); zeros for a cache hit.
     """
 
     def __init__(
@@ -103,6 +108,8 @@ class Supervision:
         self._match_set = set(self._match_pairs)
         self._pair_stats: np.ndarray | None = None
         self._count_maps: np.ndarray | None = None
+        self.timings: dict[str, float] = {}
+        self.computed: dict[str, int] = {}
 
     # Flow ------------------------------------------------------------------------------------
 

@@ -61,6 +61,7 @@ class TestResume:
         # batch_pairs=2 is one unordered pair per call, so exactly the 20 finished pairs are
         # skipped and no pair is computed twice.
         assert len(resumed_flow.pairs) == total - 20
+        assert resumed.computed["flow_pairs"] == total - 20
         assert not set(resumed_flow.pairs) & set(failing.pairs)
 
         fresh = preprocess(
@@ -85,8 +86,9 @@ class TestResume:
             progress=False,
         )
         flow, matcher = make_flow(clip.frames), make_matcher(clip.frames)
-        preprocess(clip, flow, matcher, None, CONFIG, tmp_path, progress=False)
+        again = preprocess(clip, flow, matcher, None, CONFIG, tmp_path, progress=False)
         assert flow.pairs == [] and matcher.calls == 0
+        assert again.computed == {"flow_pairs": 0, "chain_pairs": 0, "match_pairs": 0}
 
     def test_interrupted_matching_resumes(self, clip, make_flow, make_matcher, tmp_path):
         with pytest.raises(KeyboardInterrupt):
