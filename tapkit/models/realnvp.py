@@ -147,12 +147,13 @@ class Coupling(nn.Module):
             s, t: float [B, P] each, in the coordinates' dtype.
         """
         kept = torch.stack([coords[i] for i in self.kept], dim=-1)  # [B, P, 2]
-        h = F.leaky_relu_(self.pe_proj(self.pe(kept)), _LEAKY_SLOPE)
+        # Out-of-place activations on purpose: F.linear of a 3-D input with a bias returns a
+        # view, and an in-place op on it makes autograd clone and copy every gradient.
+        h = F.leaky_relu(self.pe_proj(self.pe(kept)), _LEAKY_SLOPE)
         h = F.linear(h, self.st_in.weight[:, self.code_dim :])
-        h += row_bias.to(h.dtype)[:, None, :]
-        h = F.leaky_relu_(h, _LEAKY_SLOPE)
+        h = F.leaky_relu(h + row_bias.to(h.dtype)[:, None, :], _LEAKY_SLOPE)
         for layer in self.st_hidden:
-            h = F.leaky_relu_(layer(h), _LEAKY_SLOPE)
+            h = F.leaky_relu(layer(h), _LEAKY_SLOPE)
         st = self.st_out(h).to(coords[0].dtype)
         s = st[..., 0].clamp(-self.s_clamp, self.s_clamp)
         return s, st[..., 1]
@@ -221,9 +222,9 @@ class DepthTimeAffine(nn.Module):
             [first.weight[:, : self.time_column], first.weight[:, self.time_column + 1 :]], 1
         )
         h = F.linear(features, weight)
-        h += row_bias.to(h.dtype)[:, None, :]
+        h = h + row_bias.to(h.dtype)[:, None, :]
         for layer in self.layers[1:]:
-            h = layer(F.relu_(h))
+            h = layer(F.relu(h))
         return h.to(z.dtype)
 
     @staticmethod
