@@ -21,7 +21,8 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from tapkit.plugins import PluginHost
-from tapkit.run import RunContext, resolve_device, track
+from tapkit.components.device import resolve_device
+from tapkit.run import RunContext, track
 from tapkit.types import Clip, Queries, Tracks
 
 log = logging.getLogger(__name__)
@@ -46,7 +47,7 @@ def seed_everything(seed: int) -> None:
     import torch
 
     random.seed(seed)
-    np.random.seed(seed % 2**32)
+    np.random.seed(seed % 2**32)  # noqa: NPY002 - seeds third-party code using the global RNG
     torch.manual_seed(seed)
 
 

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from tapkit.errors import ConfigError, DeviceError
+from tapkit.errors import ConfigError
 from tapkit.registry import Registry
 from tapkit.types import Clip, Queries, Tracks
 
@@ -62,22 +62,6 @@ class ComponentRecord:
             for kind, info in self.ran.items()
             if "requested" in info
         ]
-
-
-def resolve_device(requested: str) -> str:
-    """``"auto"`` → ``"cuda"`` if available else ``"cpu"``; ``"cuda"`` without CUDA is an
-    error naming the option."""
-    import torch
-
-    requested = str(requested or "auto")
-    if requested == "auto":
-        return "cuda" if torch.cuda.is_available() else "cpu"
-    if requested.startswith("cuda") and not torch.cuda.is_available():
-        raise DeviceError(
-            f"device={requested} was asked for, but CUDA is not available on this machine",
-            hint="use device=cpu (or device=auto to take CUDA only when present)",
-        )
-    return requested
 
 
 @dataclass
@@ -131,13 +115,14 @@ class RunContext:
             component = self.registry.build(kind, config, **extra)
             info = component.describe() if component is not None else {"name": config.name}
         except MissingWeights as missing:
-            if not missing.fallback:
+            name = self._first_available_fallback(kind, missing.fallback)
+            if name is None:
                 raise
             log.warning(
                 "%s=%s: %s -- running %s=%s instead (set %s.fallback=null to make this an error)",
-                kind, config.name, missing.message, kind, missing.fallback, kind,
+                kind, config.name, missing.message, kind, name, kind,
             )
-            fallback = self.registry.config_of(kind, {"name": missing.fallback})
+            fallback = self.registry.config_of(kind, {"name": name})
             component = self.registry.build(kind, fallback, **extra)
             info = component.describe() if component is not None else {"name": fallback.name}
             info.update(requested=config.name, reason=missing.message)
@@ -145,6 +130,17 @@ class RunContext:
         if kind in ("flow", "matcher", "mask"):
             self._built[kind] = component
         return component
+
+    def _first_available_fallback(self, kind: str, fallback: str | None) -> str | None:
+        """The first usable name of a comma-separated fallback list ("files,color"): mask
+        files are usable only when the clip came with masks."""
+        for name in (n.strip() for n in (fallback or "").split(",")):
+            if not name:
+                continue
+            if kind == "mask" and name == "files" and self.clip.masks is None:
+                continue
+            return name
+        return None
 
     def _build_custom(self, kind: str, node: Any, kwargs: dict[str, Any]) -> Any:
         """``<kind>._target_=pkg.Class`` with ``allow_custom_targets=true``: the user opted in

@@ -28,9 +28,10 @@ from kornia.feature import LoFTR
 from kornia.feature.loftr.loftr import default_cfg
 from kornia.feature.loftr.loftr import urls as KORNIA_URLS
 
+from tapkit.components.device import resolve_device as shared_resolve_device
 from tapkit.components.matcher import Matcher
 from tapkit.components.weights import find_checkpoint, torch_hub_checkpoint
-from tapkit.errors import ConfigError, DeviceError, WeightsError
+from tapkit.errors import ConfigError, WeightsError
 from tapkit.types import Matches
 from tapkit_loftr.config import LoFTRConfig
 
@@ -42,17 +43,9 @@ STRIDE = 8
 LUMA = (0.299, 0.587, 0.114)
 
 
-def resolve_device(device: str | None) -> torch.device:
+def resolve_device(device: str | torch.device | None) -> torch.device:
     """``"auto"`` -> CUDA when available, else CPU; an unavailable CUDA is an error."""
-    name = str(device or "auto")
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise DeviceError(
-            f"matcher=loftr: device={name} was asked for, but CUDA is not available",
-            hint="use matcher.device=cpu or matcher.device=auto",
-        )
-    return torch.device(name)
+    return torch.device(shared_resolve_device(None if device is None else str(device), "matcher.device"))
 
 
 def variant_urls(variant: str) -> list[str]:

@@ -25,9 +25,10 @@ from torchvision.models.optical_flow import (
     raft_small,
 )
 
+from tapkit.components.device import resolve_device as shared_resolve_device
 from tapkit.components.flow import FlowSupervisor
 from tapkit.components.weights import find_checkpoint, torch_hub_checkpoint
-from tapkit.errors import ConfigError, DeviceError, WeightsError
+from tapkit.errors import ConfigError, WeightsError
 from tapkit_raft.config import RAFTConfig
 
 log = logging.getLogger(__name__)
@@ -44,15 +45,7 @@ PRINCETON_SOURCE = "https://github.com/princeton-vl/RAFT (download_models.sh: ra
 
 def resolve_device(device: str | torch.device | None) -> torch.device:
     """``"auto"`` -> CUDA when available, else CPU; an unavailable CUDA is an error."""
-    name = str(device or "auto")
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise DeviceError(
-            f"flow=raft: device={name} was asked for, but CUDA is not available",
-            hint="use flow.device=cpu or flow.device=auto",
-        )
-    return torch.device(name)
+    return torch.device(shared_resolve_device(None if device is None else str(device), "flow.device"))
 
 
 def default_weights(config: RAFTConfig) -> Any:

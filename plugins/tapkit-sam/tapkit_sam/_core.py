@@ -36,9 +36,10 @@ from segment_anything.modeling import (
 )
 from segment_anything.utils.transforms import ResizeLongestSide
 
+from tapkit.components.device import resolve_device as shared_resolve_device
 from tapkit.components.mask import MaskProvider
 from tapkit.components.weights import find_checkpoint, torch_hub_dir
-from tapkit.errors import ConfigError, DataError, DeviceError, WeightsError
+from tapkit.errors import ConfigError, DataError, WeightsError
 from tapkit.types import Clip
 from tapkit_sam.carry import CarryOptions, CarryResult, boxes_from_mask, carry_boxes
 from tapkit_sam.config import SAMConfig
@@ -79,17 +80,9 @@ PATCH = 16
 PROMPTS = ("auto", "mask", "boxes", "color")
 
 
-def resolve_device(device: str | None) -> torch.device:
+def resolve_device(device: str | torch.device | None) -> torch.device:
     """``"auto"`` -> CUDA when available, else CPU; an unavailable CUDA is an error."""
-    name = str(device or "auto")
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name.startswith("cuda") and not torch.cuda.is_available():
-        raise DeviceError(
-            f"mask=sam: device={name} was asked for, but CUDA is not available",
-            hint="use mask.device=cpu or mask.device=auto",
-        )
-    return torch.device(name)
+    return torch.device(shared_resolve_device(None if device is None else str(device), "mask.device"))
 
 
 def check_config(config: SAMConfig) -> None:

@@ -22,7 +22,8 @@ class SAMConfig(WeightedConfig):
 
     name: str = "sam"
     checkpoint: str | None = "auto"  # "auto" (torch hub checkpoints/), a .pth path, or null
-    fallback: str | None = "color"  # weight-free masks used instead when the checkpoint is missing
+    fallback: str | None = "files,color"  # used instead when the checkpoint is missing: the
+    #                                        clip's own masks if it has them, else colour
     device: str = "auto"  # "auto" (the run's device), "cpu" or "cuda[:N]"
     variant: str = "medsam"  # "medsam" (MedSAM weights and preprocessing) or "sam"
     model_type: str = "vit_b"  # SAM image encoder: vit_b, vit_l or vit_h (MedSAM: vit_b only)

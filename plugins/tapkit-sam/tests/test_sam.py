@@ -331,7 +331,7 @@ class TestCheckpoints:
         with pytest.raises(MissingWeights) as info:
             make_masks(checkpoint="auto", variant="medsam")
         expected = tmp_path / "torch_home" / "hub" / "checkpoints" / "medsam_vit_b.pth"
-        assert info.value.path == expected and info.value.fallback == "color"
+        assert info.value.path == expected and info.value.fallback == "files,color"
         assert str(expected) in str(info.value)
         assert "bowang-lab/MedSAM" in str(info.value)
 
@@ -408,7 +408,7 @@ class TestPlugin:
             },
             device="cpu",
         )
-        assert isinstance(provider, SAMMasks) and provider.config.fallback == "color"
+        assert isinstance(provider, SAMMasks) and provider.config.fallback == "files,color"
 
     def test_plugin_module_imports_no_torch(self):
         code = "import sys, tapkit_sam.plugin; print('torch' in sys.modules)"
