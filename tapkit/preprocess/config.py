@@ -34,7 +34,8 @@ class PreprocessConfig:
         default_factory=lambda: [1, 2, 3, 4, 6, 8, 12, 16, 24, 32]
     )  # schedule="window": |i - j| that get direct flow (both directions); must include 1
     max_interval: int | None = None  # largest |i - j| with any flow (null = T - 1, every pair)
-    batch_pairs: int = 8  # ordered pairs per flow-supervisor call (forward and backward together)
+    batch_pairs: int = 8  # ordered pairs per flow-supervisor call: batch_pairs // 2 frame pairs,
+    #                       each in both directions (at least one pair)
 
     # Filtering (REFERENCE.md 5.3) ------------------------------------------------------------
     cycle_threshold: float = 3.0  # px: forward-backward discrepancy below this is consistent

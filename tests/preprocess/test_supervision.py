@@ -109,3 +109,43 @@ class TestWithoutMatcher:
         )
         matches = supervision.matches(0, 4)
         assert len(matches) == len(make_matcher(clip.frames)(clip.frames[0], clip.frames[4]))
+
+
+class TestEdgeCases:
+    def test_single_frame_clip(self, clip, make_flow, tmp_path):
+        from tapkit.types import Clip
+
+        one = Clip("one", clip.frames[:1], clip.masks[:1])
+        supervision = preprocess(
+            one, make_flow(clip.frames), None, None, PreprocessConfig(), tmp_path, progress=False
+        )
+        assert supervision.flow_pairs() == [] and supervision.pair_stats().shape == (1, 1)
+        assert supervision.count_map(0).sum() == 0
+
+    def test_frames_must_be_uint8_rgb(self, clip, make_flow, tmp_path):
+        from tapkit.errors import DataError
+        from tapkit.types import Clip
+
+        bad = Clip("bad", clip.frames.astype(np.float32))
+        with pytest.raises(DataError, match="uint8"):
+            preprocess(bad, make_flow(clip.frames), None, None, PreprocessConfig(), tmp_path)
+
+    def test_mask_errors_come_before_any_flow(self, clip, make_flow, tmp_path):
+        from tapkit.builtin.config import FileMasksConfig
+        from tapkit.builtin.mask_files import FileMasks
+        from tapkit.errors import DataError
+        from tapkit.types import Clip
+
+        flow = make_flow(clip.frames)
+        no_masks = Clip("nomasks", clip.frames)
+        with pytest.raises(DataError, match="mask=none"):
+            preprocess(
+                no_masks,
+                flow,
+                None,
+                FileMasks(FileMasksConfig()),
+                PreprocessConfig(),
+                tmp_path,
+                progress=False,
+            )
+        assert flow.pairs == []
