@@ -14,16 +14,16 @@ Two schedules (``preprocess.schedule``), for a clip of T frames, ``max_interval`
     24, 32; both directions), and chained flow (composition of cycle-consistent adjacent flows,
     :mod:`tapkit.preprocess.chain`) for every other pair up to M. Flow-supervisor calls:
     ``sum_{d in W, d <= M} 2 (T - d)``: 984 for T = 60 (28 % of all pairs) and 4,784 for
-    T = 250 (8 %). Chaining costs a bilinear warp per step (about 1-2 ms at 640x512 on a CPU
-    core), cheap next to a RAFT call.
+    T = 250 (8 %). Chaining costs a few bilinear warps and one file write per chained pair
+    (27.5 ms at 640x512, measured on a loaded 2-core CPU), far less than a RAFT call.
 
 Disk (both schedules), per stored ordered pair at H x W: the flow as float32 (8 bytes per
 pixel) plus two validity masks packed to bits (2 bits per pixel): about 2.7 MB at 640x512. The
 direct flows are stored for the direct pairs, and chained flows separately (for the window
 schedule's chained-only pairs densely; for direct pairs only the pixels chaining replaced).
-So T = 60 at 640x512 takes about 9.6 GB with ``"all"`` and, with chaining to M = T - 1, about
-the same with ``"window"`` (the saving is flow-supervisor time, not disk); limit M to bound
-the disk.
+So T = 60 at 640x512 takes about 9.9 GB with ``"all"`` (extrapolated) and, with chaining to
+M = T - 1, 9.8 GB with ``"window"`` (measured): the saving is flow-supervisor time, not disk;
+limit M to bound the disk. docs/preprocessing.md has the measured times.
 """
 
 from __future__ import annotations
