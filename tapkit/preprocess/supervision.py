@@ -1,7 +1,7 @@
 """The result of preprocessing: lazy, read-only access to a clip's cached supervision.
 
 Flows stay on disk and are read one pair at a time (about 2.7 MB per pair at 640x512), so a
-60-frame all-pairs clip (about 9.6 GB of flow) never has to fit in memory. Masks and pair
+60-frame 640x512 all-pairs clip (about 9.9 GB of flow) never has to fit in memory. Masks and pair
 statistics are small and loaded up front; count maps are memory-mapped.
 
 Validity: each :class:`PairFlow` carries two clean masks, ``cycle_valid`` and
