@@ -57,4 +57,5 @@ class KMeansARAPConfig(ComponentConfig):
     form: str = "distance"  # "distance": pairwise-distance preservation (true ARAP);
     #                         "reference": the reference's |displacement| comparison
     differentiable: bool = True  # False reproduces the reference (no gradient at all)
-    max_points: int = 256  # tool points per pair used (the first ones beyond this)
+    max_points: int = 256  # tool points per pair used (beyond this, the first ones: the
+    #                        sampler draws points in random order); cost is O(max_points^2)
