@@ -9,7 +9,8 @@
    :class:`~tapkit.engine.data.PairDataModule`) for ``train.steps`` steps, with the
    ``trainer`` node's accelerator / devices / strategy / precision, checkpoints every
    ``train.checkpoint_every`` steps into ``<run dir>/checkpoints`` (``last.ckpt``), CSV logs
-   (and TensorBoard when installed) into ``<run dir>/logs``;
+   (and TensorBoard when installed) into ``<run dir>/logs/{csv,tensorboard}/version_<n>``,
+   one version per attempt;
 4. inference of the queries (:func:`~tapkit.engine.inference.track_points`).
 
 Resume: when ``<run dir>/checkpoints/last.ckpt`` exists (or ``train.resume_from`` names a
@@ -264,12 +265,13 @@ class TTOTracker(Tracker):
     def _loggers(run_dir: Path) -> list[Any]:
         from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 
-        loggers: list[Any] = [CSVLogger(str(run_dir), name="logs", version="")]
+        # One version folder per attempt, so a resumed run keeps the logs of the first.
+        loggers: list[Any] = [CSVLogger(str(run_dir / "logs"), name="csv")]
         try:
             import tensorboard  # noqa: F401
         except ImportError:
             return loggers
-        loggers.append(TensorBoardLogger(str(run_dir), name="logs", version="tensorboard"))
+        loggers.append(TensorBoardLogger(str(run_dir / "logs"), name="tensorboard"))
         return loggers
 
     def describe(self) -> dict[str, Any]:

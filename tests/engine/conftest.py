@@ -139,3 +139,53 @@ def test_train() -> TrainConfig:
 @pytest.fixture
 def test_loss() -> LossConfig:
     return LossConfig(match_fraction=0.25, mask_loss="reference")
+
+
+#: The ``test`` preset's network sizes (conf/preset/test.yaml).
+TINY_REALNVP = {
+    "name": "realnvp", "coupling_hidden": 32, "coupling_layers": 2, "pe_proj_dim": 32,
+    "code_dim": 16, "code_hidden": 32, "affine_hidden": 32, "field_hidden": 32,
+    "field_layers": 2,
+}
+
+
+@pytest.fixture(scope="session")
+def tiny_scene():
+    """A 6-frame 64x48 synthetic scene with exact ground truth and tool masks."""
+    from tapkit.synthetic import SceneConfig, generate_scene
+
+    return generate_scene(SceneConfig(seed=0, num_frames=6, width=64, height=48))
+
+
+@pytest.fixture
+def make_context(host, tiny_scene, tmp_path):
+    """``make_context(run_dir, **overrides)``: a RunContext for the tiny scene at the test
+    preset's sizes, weight-free supervisors (dis, sift, files), built without Hydra."""
+    from omegaconf import OmegaConf
+
+    from tapkit.run import RunContext
+    from tapkit.types import Clip
+
+    clip = Clip(name=tiny_scene.name, frames=tiny_scene.frames, masks=tiny_scene.tool_masks)
+
+    def make(run_dir, **overrides):
+        cfg = OmegaConf.create({
+            "seed": 0, "progress": False,
+            "flow": {"name": "dis"}, "matcher": {"name": "sift"}, "mask": {"name": "files"},
+            "deformation": TINY_REALNVP, "rigidity": {"name": "kmeans_arap"},
+            "tracker": {"name": "tto"}, "preprocess": {},
+            "trainer": {"accelerator": "cpu", "devices": 1, "precision": "32-true"},
+            "train": {"steps": 10, "pairs_per_step": 4, "points_per_pair": 32,
+                      "start_interval": 2, "interval_growth": 0.3, "checkpoint_every": 5,
+                      "log_every": 2, "tool_point_share": 0.25},
+            "render": {"samples_per_ray": 8},
+            "loss": {"scene_flow_points": 8, "mask": {"value": 1.0, "start": 0.0, "end": 0.2},
+                     "rigidity": {"value": 1.0, "start": 0.0, "end": 0.2},
+                     "long_term": {"value": 0.3}},
+        })
+        cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(
+            [f"{k}={v}" for k, v in overrides.items()]))
+        return RunContext(cfg=cfg, clip=clip, registry=host.registry, run_dir=run_dir,
+                          cache_dir=tmp_path / "cache", device="cpu")
+
+    return make

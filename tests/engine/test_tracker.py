@@ -1,0 +1,121 @@
+"""The TTO tracker end to end on a tiny synthetic clip: tracks, checkpoints, logs, resume
+(tapkit.engine.tracker)."""
+
+from __future__ import annotations
+
+import lightning as L
+import numpy as np
+import pytest
+from omegaconf import OmegaConf
+
+from tapkit.engine.config import TrainConfig
+from tapkit.engine.tracker import TTOTracker, find_resume_checkpoint, trainer_options
+from tapkit.errors import ConfigError
+from tapkit.types import Queries
+
+
+class _Killed(RuntimeError):
+    pass
+
+
+class _KillAt(L.Callback):
+    """Stops the process-to-be at a step, after the checkpoint of an earlier one."""
+
+    def __init__(self, step: int) -> None:
+        self.step = step
+
+    def on_train_batch_start(self, trainer, module, batch, batch_idx):
+        if trainer.global_step == self.step:
+            raise _Killed(f"killed at step {self.step}")
+
+
+def _queries(scene) -> Queries:
+    return Queries.from_tyx(scene.query_points, scene.group)
+
+
+def _track(context, scene, callbacks=()):
+    tracker = context.build("tracker")
+    tracker.callbacks = list(callbacks)
+    return tracker, tracker.track(context, _queries(scene))
+
+
+def test_tracks_checkpoints_and_logs(make_context, tiny_scene, tmp_path):
+    run_dir = tmp_path / "run"
+    context = make_context(run_dir)
+    tracker, tracks = _track(context, tiny_scene)
+    assert isinstance(tracker, TTOTracker)
+    n, t = len(tiny_scene.query_points), tiny_scene.num_frames
+    assert tracks.xy.shape == (n, t, 2) and np.isfinite(tracks.xy).all()
+    assert np.array_equal(tracks.occluded,
+                          tracks.occlusion_score > tracker.config.occlusion_threshold)
+    # The query frame maps to the query itself.
+    q = _queries(tiny_scene)
+    assert np.allclose(tracks.xy[np.arange(n), q.t], q.xy, atol=1e-4)
+    assert (run_dir / "checkpoints" / "last.ckpt").is_file()
+    assert (run_dir / "logs" / "csv" / "version_0" / "metrics.csv").is_file()
+    assert {"deformation", "rigidity", "tracker"} <= set(context.components.ran)
+    assert context.components.ran["deformation"]["parameters"] > 0
+    assert {"preprocess", "train", "inference"} <= set(context.timer.seconds)
+    assert tracker.module.trainer.global_step == 10
+
+
+# The reference mask loss: cv2.distanceTransform(DIST_MASK_PRECISE), behind the distance
+# field of the default mask loss, is not bit-reproducible from call to call on small frames
+# (differences of ~4e-6 px), which is not what this test is about.
+BIT_EXACT = {"loss.mask_loss": "reference"}
+
+
+def test_resume_continues_and_equals_an_uninterrupted_run(make_context, tiny_scene, tmp_path):
+    _, whole = _track(make_context(tmp_path / "whole", **BIT_EXACT), tiny_scene)
+
+    run_dir = tmp_path / "killed"
+    with pytest.raises(_Killed):
+        _track(make_context(run_dir, **BIT_EXACT), tiny_scene, callbacks=[_KillAt(7)])
+    assert (run_dir / "checkpoints" / "last.ckpt").is_file()  # from step 5
+
+    tracker, resumed = _track(make_context(run_dir, **BIT_EXACT), tiny_scene)
+    assert tracker.module.trainer.global_step == 10
+    assert np.array_equal(resumed.xy, whole.xy)
+    assert np.array_equal(resumed.occlusion_score, whole.occlusion_score)
+
+    # A finished run resumed is not trained again, and gives the same tracks.
+    tracker, again = _track(make_context(run_dir, **BIT_EXACT), tiny_scene)
+    assert np.array_equal(again.xy, whole.xy)
+
+
+def test_resume_refuses_another_configuration(make_context, tiny_scene, tmp_path):
+    run_dir = tmp_path / "run"
+    with pytest.raises(_Killed):
+        _track(make_context(run_dir), tiny_scene, callbacks=[_KillAt(6)])
+    with pytest.raises(ConfigError, match="different configuration"):
+        _track(make_context(run_dir, **{"loss.flow": 2.0}), tiny_scene)
+    # ... unless asked to start afresh.
+    tracker, _ = _track(make_context(run_dir, **{"loss.flow": 2.0, "train.resume": False}),
+                        tiny_scene)
+    assert tracker.module.trainer.global_step == 10
+
+
+def test_find_resume_checkpoint(tmp_path):
+    train = TrainConfig()
+    assert find_resume_checkpoint(tmp_path, train) is None
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "last.ckpt").write_bytes(b"")
+    assert find_resume_checkpoint(tmp_path, train) == tmp_path / "checkpoints" / "last.ckpt"
+    train.resume = False
+    assert find_resume_checkpoint(tmp_path, train) is None
+    train.resume_from = str(tmp_path)
+    assert find_resume_checkpoint(tmp_path / "elsewhere", train).name == "last.ckpt"
+    train.resume_from = str(tmp_path / "missing.ckpt")
+    with pytest.raises(ConfigError, match="no checkpoint"):
+        find_resume_checkpoint(tmp_path, train)
+
+
+def test_trainer_options():
+    train = TrainConfig(precision="bf16-mixed")
+    cfg = OmegaConf.create({"trainer": {"accelerator": "cpu", "devices": 1}})
+    options = trainer_options(cfg, "cpu", train)
+    assert options["accelerator"] == "cpu" and options["precision"] == "bf16-mixed"
+    auto = trainer_options(OmegaConf.create({}), "cuda:1", train)
+    assert auto["accelerator"] == "gpu" and auto["devices"] == [1]
+    with pytest.raises(ConfigError, match="no option"):
+        trainer_options(OmegaConf.create({"trainer": {"gpus": 2}}), "cpu", train)
