@@ -25,11 +25,18 @@ progress: true          # progress bars (off when not a terminal)
 cache_dir: ${oc.env:TAPKIT_CACHE,'~/.cache/tapkit'}   # preprocessing cache and demo data
 allow_custom_targets: false   # allow `<kind>._target_=pkg.Class` outside the registry
 
+# The run dir is named from the choices and overrides (no timestamp), so rerunning the same
+# command finds its checkpoints and resumes; a finished run only redoes inference.
 hydra:
   run:
-    dir: outputs/${hydra:runtime.choices.method}/${hydra:runtime.choices.data}/${now:%Y-%m-%d_%H-%M-%S}
+    dir: outputs/${hydra:runtime.choices.method}/${hydra:runtime.choices.data}/${tapkit_run_name:${hydra:job.override_dirname}}
   sweep:
     dir: multirun/${now:%Y-%m-%d_%H-%M-%S}
     subdir: ${hydra.job.num}
   job:
     chdir: false
+    config:
+      override_dirname:
+        kv_sep: "="
+        item_sep: ","
+        exclude_keys: [method, debug, progress, device]

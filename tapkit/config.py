@@ -47,6 +47,7 @@ def _preprocess_schema() -> type:
 def register_configs(host: PluginHost, store: ConfigStore | None = None) -> None:
     """Put the schema and every registered component into Hydra's ConfigStore."""
     store = store or ConfigStore.instance()
+    register_resolvers()
 
     @dataclass
     class Schema:
@@ -77,6 +78,25 @@ def register_configs(host: PluginHost, store: ConfigStore | None = None) -> None
     store.store(name="tapkit_schema", node=Schema)
     for spec in host.registry.specs():
         store.store(group=spec.kind, name=spec.name, node=spec.config, provider=spec.plugin)
+
+
+def run_name(override_dirname: str) -> str:
+    """The last part of a run dir: the overrides, or "default" when there are none (so that
+    no run dir is the parent of another)."""
+    import hashlib
+
+    name = override_dirname.replace("/", "_") or "default"
+    if len(name) > 120:  # file-name limits: keep a readable head and a hash of the rest
+        name = name[:100] + "-" + hashlib.sha256(name.encode()).hexdigest()[:12]
+    return name
+
+
+def register_resolvers() -> None:
+    """OmegaConf resolvers the config tree uses (idempotent)."""
+    from omegaconf import OmegaConf
+
+    if not OmegaConf.has_resolver("tapkit_run_name"):
+        OmegaConf.register_new_resolver("tapkit_run_name", run_name)
 
 
 def conf_dir() -> Path:
