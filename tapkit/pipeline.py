@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
-from tapkit.plugins import PluginHost
 from tapkit.components.device import resolve_device
+from tapkit.plugins import PluginHost
 from tapkit.run import RunContext, track
 from tapkit.types import Clip, Queries, Tracks
 
