@@ -1,10 +1,10 @@
 """The plugin's tests: tapkit's matcher contract suite, plus one accuracy check."""
 
 import numpy as np
-
-from tapkit.testing import MatcherContract, textured_pair
 from tapkit_orb._core import ORBMatcher
 from tapkit_orb.config import ORBConfig
+
+from tapkit.testing import MatcherContract, textured_pair
 
 
 class TestORBMatcher(MatcherContract):
