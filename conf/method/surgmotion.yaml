@@ -8,7 +8,8 @@
 #   python -m tapkit +method=surgmotion +experiment=reference              (the released code)
 # tapkit's defaults depart from the released code where it is broken (docs/methods.md):
 # the distance-field mask loss, a differentiable true ARAP, AND flow validity, schedules that
-# switch the tool terms on early enough for short runs, and more points on the tools.
+# switch the tool terms on early enough for short runs, and more points on the tools. (The
+# differentiable distance-preserving ARAP is rigidity=kmeans_arap's default.)
 defaults:
   - override /tracker: tto
   - override /flow: raft
@@ -35,6 +36,3 @@ loss:
   flow_validity: and
 train:
   tool_point_share: 0.25
-rigidity:
-  differentiable: true
-  form: distance

@@ -8,6 +8,7 @@ preprocess:
   matcher_pairs: budget
   match_budget: 400
 train:
+  seed: ${seed}              # the run seed (top-level `seed`)
   steps: 1500
   pairs_per_step: 8
   points_per_pair: 128

@@ -8,6 +8,7 @@
 # The affine pre-layer keeps its intended 2 layers; +experiment=reference restores the
 # released code's accidental 8 (REFERENCE.md 2.2, 7.13).
 train:
+  seed: ${seed}              # the run seed (top-level `seed`)
   steps: 100000
   pairs_per_step: 8
   points_per_pair: 256

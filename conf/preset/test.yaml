@@ -9,6 +9,7 @@ preprocess:
   matcher_pairs: budget   # a few matched pairs, not all
   match_budget: 16
 train:
+  seed: ${seed}              # the run seed (top-level `seed`)
   steps: 20
   pairs_per_step: 4
   points_per_pair: 32

@@ -35,7 +35,8 @@ class RenderConfig:
     alpha_uses_interval: bool = False  # alpha = 1 - exp(-sigma * delta) (reference: no delta)
     renormalize: bool = False  # divide composited points by the sum of weights (reference: no)
     max_weight_inference: bool = True  # inference takes the max-weight sample (reference)
-    occlusion_epsilon: float = 0.06875  # depth margin of the occlusion test, 1.1 * range / 32
+    occlusion_epsilon: float | None = None  # depth margin of the occlusion test (null:
+    #                                        the reference's 1.1 * depth range / K)
 
 
 @dataclass

@@ -54,7 +54,8 @@ def node_to(dataclass_type: type, node: Any) -> Any:
         return dataclass_type()
     if isinstance(node, dataclass_type):
         return node
-    merged = OmegaConf.merge(OmegaConf.structured(dataclass_type), node)
+    # Resolve interpolations (``train.seed: ${seed}``) in the node's own config first.
+    merged = OmegaConf.merge(OmegaConf.structured(dataclass_type), _plain(node))
     return OmegaConf.to_object(merged)
 
 

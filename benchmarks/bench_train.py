@@ -1,0 +1,280 @@
+"""Training cost: seconds per optimisation step of test-time optimisation, per preset and
+precision, next to the arithmetic floor.
+
+Usage::
+
+    python benchmarks/bench_train.py                      # fast + paper, fp32 + bf16, 3 steps
+    python benchmarks/bench_train.py --presets paper --steps 3
+    python benchmarks/bench_train.py --quick --out /tmp/t.json   # seconds (tests)
+
+What one step is: exactly what :class:`tapkit.engine.module.TTOModule` does per batch, without
+Lightning's loop around it: the forward pass of B pairs x N points x K samples
+(:func:`~tapkit.engine.forward.forward_pairs`), every loss term with a non-zero weight (the
+weights of the run's last step, plus the SurgMotion terms: mask, ARAP, long-term, so the
+number is the most a step costs), backward, and the Adam step. The batch is random (the cost
+does not depend on the data) and the model randomly initialised, at the sizes of each preset
+(``tapkit/conf/preset/*.yaml``: its ``deformation``, ``render``, ``train`` and ``loss``
+nodes over the schema defaults). Median of ``--steps`` timed steps after one warm-up, in
+``fp32`` and under ``torch.autocast(dtype=bfloat16)`` (Lightning's ``bf16-mixed``), on the
+CPU and on CUDA when present.
+
+The floor: FLOPs per step counted from the model's ``nn.Linear`` layers during one forward
+(hooks: rows x in x out MACs), x 2 (FLOPs per MAC) x 3 (backward ~ 2 x forward), over the
+machine's 2048^2 GEMM rate in the same precision measured in the same run. ``x floor`` is
+time / floor. The reference implementation's step at its own sizes is about 24 s on this
+2-core CPU (REFERENCE.md 8.3; 2.4 TFLOP); ``speedup_vs_reference`` divides that by ours at
+the paper preset. ``bf16_error`` compares the bf16 forward to the fp32 one on the same batch
+(max |xy_j| difference in pixels and relative difference of the total loss).
+The JSON (``--out``, default ``benchmarks/results/train.json``) holds every number.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import sys
+from dataclasses import fields, replace
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import (  # noqa: E402
+    ROOT,
+    base_parser,
+    load_average,
+    load_report,
+    machine_info,
+    measure,
+    print_header,
+    table,
+    write_json,
+)
+
+PRESETS = ROOT / "tapkit" / "conf" / "preset"
+HEIGHT, WIDTH, FRAMES = 256, 320, 40
+#: The reference's measured CPU step at its sizes (REFERENCE.md 8.3), seconds.
+REFERENCE_STEP_S = 24.0
+
+
+def preset_configs(name: str):
+    """(RealNVPConfig, RenderConfig, TrainConfig, LossConfig) of a preset: the schema
+    defaults with the preset's nodes over them (interpolations such as ``${seed}`` skipped)."""
+    import yaml
+
+    from tapkit.engine.config import LossConfig, Ramp, RenderConfig, TrainConfig
+    from tapkit.models.config import RealNVPConfig
+
+    node = yaml.safe_load((PRESETS / f"{name}.yaml").read_text()) or {}
+
+    def build(cls, values):
+        known = {f.name for f in fields(cls)}
+        plain = {k: v for k, v in (values or {}).items()
+                 if k in known and not (isinstance(v, str) and "${" in v)}
+        if cls is LossConfig:
+            plain = {k: Ramp(**v) if isinstance(v, dict) else v for k, v in plain.items()}
+        return cls(**plain)
+
+    return (build(RealNVPConfig, node.get("deformation")), build(RenderConfig, node.get("render")),
+            build(TrainConfig, node.get("train")), build(LossConfig, node.get("loss")))
+
+
+def random_batch(pairs: int, points: int, match_fraction: float, device: str, seed: int = 0):
+    """A PairBatch of random points on a HEIGHT x WIDTH clip of FRAMES frames."""
+    import torch
+
+    from tapkit.engine.batch import PairBatch
+    from tapkit.engine.losses import tool_distance_field
+
+    g = torch.Generator().manual_seed(seed)
+    frames_i = torch.randint(0, FRAMES, (pairs,), generator=g)
+    frames_j = (frames_i + torch.randint(1, 10, (pairs,), generator=g)) % FRAMES
+    size = torch.tensor([WIDTH - 1.0, HEIGHT - 1.0])
+    xy_i = torch.rand(pairs, points, 2, generator=g) * size
+    xy_j = (xy_i + torch.randn(pairs, points, 2, generator=g) * 5).clamp(min=0).minimum(size)
+    is_match = torch.zeros(pairs, points, dtype=torch.bool)
+    is_match[:, points - int(round(points * match_fraction)):] = True
+    tool = torch.rand(pairs, points, generator=g) < 0.3
+    mask = torch.zeros(HEIGHT, WIDTH, dtype=torch.bool)
+    mask[80:160, 100:140] = True
+    field = torch.as_tensor(tool_distance_field(mask.numpy())).expand(pairs, HEIGHT, WIDTH)
+    batch = PairBatch(
+        frames_i=frames_i, frames_j=frames_j, xy_i=xy_i.round(), xy_j=xy_j,
+        rgb_i=torch.rand(pairs, points, 3, generator=g),
+        weight=torch.rand(pairs, points, generator=g),
+        flow_valid=torch.rand(pairs, points, generator=g) < 0.9, is_match=is_match,
+        tool_i=tool.float(), tool_field_j=field.contiguous(), height=HEIGHT, width=WIDTH,
+    )
+    return batch.to(device)
+
+
+class LinearMacs:
+    """Counts rows x in x out of every nn.Linear call while active (forward hooks)."""
+
+    def __init__(self, module) -> None:
+        from torch import nn
+
+        self.macs = 0
+        self.handles = [m.register_forward_hook(self._hook) for m in module.modules()
+                        if isinstance(m, nn.Linear)]
+
+    def _hook(self, module, inputs, output) -> None:
+        rows = inputs[0].numel() // inputs[0].shape[-1]
+        self.macs += rows * module.in_features * module.out_features
+
+    def close(self) -> None:
+        for handle in self.handles:
+            handle.remove()
+
+
+def make_step(preset: str, device: str, precision: str):
+    """(step function, module, batch, total loss function) at a preset's sizes."""
+    import torch
+
+    from tapkit.engine.config import Ramp
+    from tapkit.engine.forward import forward_pairs
+    from tapkit.engine.module import TTOModule
+    from tapkit.models.config import KMeansARAPConfig
+    from tapkit.models.realnvp import RealNVPDeformation
+    from tapkit.models.rigidity import KMeansARAP
+
+    deformation, render, train, loss = preset_configs(preset)
+    loss = replace(loss, mask=Ramp(1.0), rigidity=Ramp(1.0), long_term=Ramp(0.3))
+    torch.manual_seed(0)
+    model = RealNVPDeformation(deformation, num_frames=FRAMES).to(device)
+    module = TTOModule(model, KMeansARAP(KMeansARAPConfig()).to(device), train, loss, render)
+    optimizer = module.configure_optimizers()["optimizer"]
+    batch = random_batch(train.pairs_per_step, train.points_per_pair, loss.match_fraction,
+                         device)
+    weights = module.weights(train.steps)  # the last step: every ramp at its value
+    autocast = (torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16)
+                if precision == "bf16" else contextlib.nullcontext())
+    generator = torch.Generator(device=device).manual_seed(0)
+
+    def total(batch):
+        with autocast:
+            out = forward_pairs(model, batch, render, stratified=True, generator=generator)
+            terms = module.losses(batch, out, weights)
+        return sum(weights[n] * v.float() for n, v in terms.items()), out
+
+    def step() -> None:
+        optimizer.zero_grad(set_to_none=True)
+        value, _ = total(batch)
+        value.backward()
+        optimizer.step()
+
+    return step, module, batch, total, (train, render)
+
+
+def bench_case(preset: str, device: str, precision: str, steps: int) -> dict[str, Any]:
+    import torch
+
+    step, module, batch, total, (train, render) = make_step(preset, device, precision)
+    counter = LinearMacs(module.model)
+    with torch.no_grad():
+        total(batch)
+    counter.close()
+    sync = torch.cuda.synchronize if device.startswith("cuda") else None
+    timing = measure(step, repeats=steps, warmup=1, sync=sync)
+    return {
+        "preset": preset, "device": device, "precision": precision,
+        "pairs": train.pairs_per_step, "points": train.points_per_pair,
+        "samples": render.samples_per_ray,
+        "parameters": sum(p.numel() for p in module.model.parameters()),
+        "forward_linear_macs": counter.macs,
+        "step_flop": counter.macs * 2 * 3,
+        "seconds": timing.as_dict(),
+    }
+
+
+def bf16_error(preset: str, device: str) -> dict[str, float]:
+    """bf16 forward vs fp32 forward of one batch at a preset's sizes."""
+    import torch
+
+    _, _, batch, total32, _ = make_step(preset, device, "fp32")
+    _, _, _, total16, _ = make_step(preset, device, "bf16")
+    with torch.no_grad():
+        loss32, out32 = total32(batch)
+        loss16, out16 = total16(batch)
+    return {
+        "max_xy_px": float((out32.xy_j - out16.xy_j.float()).abs().max()),
+        "median_xy_px": float((out32.xy_j - out16.xy_j.float()).abs().median()),
+        "loss_relative": float((loss32 - loss16).abs() / loss32.abs().clamp_min(1e-12)),
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = base_parser(__doc__.split("\n")[0], "train.json")
+    parser.add_argument("--presets", default="fast,paper", help="comma-separated presets")
+    parser.add_argument("--precisions", default="fp32,bf16", help="fp32,bf16")
+    parser.add_argument("--steps", type=int, default=3, help="timed steps after 1 warm-up")
+    parser.add_argument("--no-cuda", action="store_true", help="CPU only, even with a GPU")
+    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    args = parser.parse_args(argv)
+
+    import torch
+    from bench_machine import gemm_rate
+
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    presets = ["test"] if args.quick else [p for p in args.presets.split(",") if p]
+    precisions = [p for p in args.precisions.split(",") if p]
+    steps = 1 if args.quick else args.steps
+    devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() and not args.no_cuda else [])
+    before = load_average()
+
+    rates = {}
+    for device in devices:
+        for precision in precisions:
+            rate = gemm_rate(512 if args.quick else 2048, precision, device,
+                             repeats=3 if args.quick else 7, warmup=1,
+                             tf32=None if device == "cpu" else True)
+            rates[f"{device}_{precision}"] = rate["gflops"]
+
+    cases = []
+    for device in devices:
+        for preset in presets:
+            for precision in precisions:
+                case = bench_case(preset, device, precision, steps)
+                floor = case["step_flop"] / (rates[f"{device}_{precision}"] * 1e9)
+                case["floor_seconds"] = floor
+                case["x_floor"] = case["seconds"]["median"] / floor
+                if preset == "paper" and device == "cpu":
+                    case["speedup_vs_reference"] = REFERENCE_STEP_S / case["seconds"]["median"]
+                cases.append(case)
+                print(f"  {device} {preset} {precision}: {case['seconds']['median']:.3f} s/step",
+                      flush=True)
+    errors = {f"{device}_{preset}": bf16_error(preset, device)
+              for device in devices for preset in presets} if "bf16" in precisions else {}
+
+    result = {
+        "benchmark": "train",
+        "quick": bool(args.quick),
+        "machine": machine_info(),
+        "load_average": load_report(before, load_average()),
+        "gemm_gflops": rates,
+        "reference_step_seconds": REFERENCE_STEP_S,
+        "cases": cases,
+        "bf16_error": errors,
+    }
+    write_json(args.out, result)
+    print_report(result)
+    return 0
+
+
+def print_report(result: dict[str, Any]) -> None:
+    print_header("bench_train", result["machine"], result["load_average"])
+    rows = [
+        [c["device"], c["preset"], c["precision"], f"{c['pairs']}x{c['points']}x{c['samples']}",
+         c["step_flop"] / 1e12, c["seconds"]["median"], c["seconds"]["min"],
+         c["floor_seconds"], c["x_floor"], c.get("speedup_vs_reference")]
+        for c in result["cases"]
+    ]
+    print(table(["device", "preset", "precision", "BxNxK", "TFLOP", "s/step", "min",
+                 "floor s", "x floor", "vs ref"], rows))
+    for key, err in result["bf16_error"].items():
+        print(f"bf16 vs fp32 {key}: max |dxy| {err['max_xy_px']:.3g} px, median "
+              f"{err['median_xy_px']:.3g} px, loss rel {err['loss_relative']:.2e}")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,8 @@
+# @package _global_
+# Ablation row "arap_lt": ARAP + long-term loss.
+# A term that is on keeps the method's weight and schedule; one that is off gets weight 0.
+#   python -m tapkit +method=surgmotion +experiment/ablation=arap_lt flow=dis matcher=sift mask=files
+# All six rows in one multirun: +experiment=ablation_grid (conf/experiment/ablation_grid.yaml).
+loss:
+  mask:
+    value: 0.0

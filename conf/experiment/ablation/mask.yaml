@@ -1,0 +1,10 @@
+# @package _global_
+# Ablation row "mask": the tool-mask loss alone.
+# A term that is on keeps the method's weight and schedule; one that is off gets weight 0.
+#   python -m tapkit +method=surgmotion +experiment/ablation=mask flow=dis matcher=sift mask=files
+# All six rows in one multirun: +experiment=ablation_grid (conf/experiment/ablation_grid.yaml).
+loss:
+  rigidity:
+    value: 0.0
+  long_term:
+    value: 0.0
