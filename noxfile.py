@@ -6,6 +6,7 @@ session would install torch (several GB) each time. Run them as ``.venv/bin/nox 
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import nox
@@ -14,37 +15,39 @@ nox.options.default_venv_backend = "none"
 nox.options.sessions = ["lint", "tests"]
 
 ROOT = Path(__file__).parent
+#: The interpreter nox runs under (.venv/bin/nox: the project venv), not `python` on PATH.
+PYTHON = sys.executable
 PLUGINS = sorted(p.name for p in (ROOT / "plugins").iterdir() if (p / "pyproject.toml").exists())
 
 
 @nox.session
 def lint(session: nox.Session) -> None:
     """ruff: lint and format check."""
-    session.run("ruff", "check", "tapkit", "tests", "plugins", "examples", "benchmarks")
+    session.run(PYTHON, "-m", "ruff", "check", "tapkit", "tests", "plugins", "examples", "benchmarks")
 
 
 @nox.session
 def tests(session: nox.Session) -> None:
     """The whole test suite (what CI runs)."""
-    session.run("python", "-m", "pytest", *session.posargs)
+    session.run(PYTHON, "-m", "pytest", *session.posargs)
 
 
 @nox.session
 @nox.parametrize("plugin", PLUGINS)
 def plugins(session: nox.Session, plugin: str) -> None:
     """Install one first-party plugin and run its tests (its contract suite included)."""
-    session.run("python", "-m", "pip", "install", "-q", "--no-deps", "-e", f"plugins/{plugin}")
-    session.run("python", "-m", "pytest", f"plugins/{plugin}/tests", *session.posargs)
+    session.run(PYTHON, "-m", "pip", "install", "-q", "--no-deps", "-e", f"plugins/{plugin}")
+    session.run(PYTHON, "-m", "pytest", f"plugins/{plugin}/tests", *session.posargs)
 
 
 @nox.session
 def bench(session: nox.Session) -> None:
     """The performance suite: JSON under benchmarks/results/ (never timed tests)."""
     for script in sorted((ROOT / "benchmarks").glob("bench_*.py")):
-        session.run("python", str(script), *session.posargs)
+        session.run(PYTHON, str(script), *session.posargs)
 
 
 @nox.session
 def docs(session: nox.Session) -> None:
     """Check that the docs' doctests run."""
-    session.run("python", "-m", "pytest", "--doctest-modules", "tapkit/eval", "tapkit/types.py")
+    session.run(PYTHON, "-m", "pytest", "--doctest-modules", "tapkit/eval", "tapkit/types.py")
