@@ -94,15 +94,34 @@ def run_pipeline(cfg: DictConfig, host: PluginHost, run_dir: Path | None = None)
         cache_dir=cache_dir / "preprocess", device=device,
     )
     context.timer.seconds.update(timer_stages)
-    work_tracks = track(context, work_queries)
+    dense_step = int(cfg.output.get("dense_grid", 0) or 0)
+    dense_queries = _dense_grid_queries(work_clip, dense_step) if dense_step > 0 else None
+    if dense_queries is not None:
+        # One tracking pass for the user's queries and the grid (a TTO method trains once).
+        both = _concat_queries(work_queries, dense_queries)
+        both_tracks = track(context, both)
+        work_tracks, dense_tracks = _split_tracks(both_tracks, len(work_queries))
+    else:
+        work_tracks = track(context, work_queries)
     tracks = resolution.tracks_to_input(work_tracks)
 
     write_tracks(run_dir / "tracks.npz", tracks, queries)
     outputs: dict[str, Any] = {"tracks": "tracks.npz"}
+    if dense_queries is not None:
+        write_tracks(run_dir / "dense_tracks.npz", resolution.tracks_to_input(dense_tracks),
+                     resolution.queries_to_input(dense_queries))
+        outputs["dense_tracks"] = "dense_tracks.npz"
 
     if cfg.output.overlay:
         with context.timer.stage("overlay"):
             outputs["overlay"] = _write_overlay(run_dir, clip, tracks, queries, cfg)
+
+    if cfg.output.get("contact_sheet", False):
+        from tapkit.viz import contact_sheet
+
+        contact_sheet(run_dir / "sheet.png", clip.frames, tracks, queries.group,
+                      trail=int(cfg.output.trail), title=f"{_method_name(cfg)} on {clip.name}")
+        outputs["contact_sheet"] = "sheet.png"
 
     metrics: dict[str, Any] = {
         "sequence": clip.name,
@@ -134,6 +153,27 @@ def run_pipeline(cfg: DictConfig, host: PluginHost, run_dir: Path | None = None)
     for line in context.components.substitutions():
         log.warning("substituted: %s", line)
     return None if result is None or not math.isfinite(result) else float(result)
+
+
+def _dense_grid_queries(clip: Clip, step: int) -> Queries:
+    """A regular grid at frame 0 (working pixels), every ``step`` pixels."""
+    from tapkit.data.queries import grid_queries
+
+    return grid_queries((clip.width, clip.height), step=step, t=0)
+
+
+def _concat_queries(first: Queries, second: Queries) -> Queries:
+    return Queries(
+        t=np.concatenate([first.t, second.t]),
+        xy=np.concatenate([first.xy, second.xy]),
+        group=np.concatenate([first.group, second.group]),
+    )
+
+
+def _split_tracks(tracks: Tracks, count: int) -> tuple[Tracks, Tracks]:
+    head = Tracks(tracks.xy[:count], tracks.occluded[:count], tracks.occlusion_score[:count])
+    tail = Tracks(tracks.xy[count:], tracks.occluded[count:], tracks.occlusion_score[count:])
+    return head, tail
 
 
 def _method_name(cfg: DictConfig) -> str:

@@ -108,3 +108,22 @@ class TestCleanErrors:
     def test_plugins_listing(self):
         result = tapkit("plugins")
         assert result.returncode == 0 and "flow: dis" in result.stdout
+
+
+def test_dense_grid_and_contact_sheet_outputs(tmp_path):
+    run_dir = tmp_path / "run"
+    result = tapkit("+method=flow_chain", *SMALL_DEMO, "output.dense_grid=16",
+                    "output.contact_sheet=true", "output.overlay=false",
+                    f"hydra.run.dir={run_dir}", f"cache_dir={tmp_path / 'cache'}")
+    assert result.returncode == 0, result.stderr
+    from tapkit.data.queries import grid_queries
+
+    dense = np.load(run_dir / "dense_tracks.npz")
+    grid = grid_queries((96, 80), step=16, t=0)
+    assert dense["tracks"].shape == (len(grid), 8, 2)
+    np.testing.assert_allclose(dense["query_points"], grid.to_tyx())
+    np.testing.assert_allclose(dense["tracks"][:, 0], grid.xy, atol=1e-4)
+    sparse = np.load(run_dir / "tracks.npz")
+    assert sparse["tracks"].shape[0] == sparse["query_points"].shape[0] == 25
+    assert (run_dir / "sheet.png").stat().st_size > 0
+    assert not (run_dir / "overlay.mp4").exists()
