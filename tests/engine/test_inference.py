@@ -136,7 +136,10 @@ class TestOcclusion:
         # counts when 1.3 < z_j - eps, not when eps reaches past it.
         scene = VeilScene()
         query = torch.tensor([[10.0, 10.0]])
-        _, score = track_points(scene, query, torch.tensor([0]), 2, H, W, RENDER)
+        # eps 0.06875 (the K = 32 value) puts the cut at 1.33: the veil's sample at 1.3 is in
+        # front of it. (With K = 21 the rule's own eps, 0.105, would cut at 1.295.)
+        narrow = RenderConfig(samples_per_ray=21, occlusion_epsilon=1.1 * 2 / 32)
+        _, score = track_points(scene, query, torch.tensor([0]), 2, H, W, narrow)
         alpha = 1 - torch.exp(torch.tensor(-0.5))
         torch.testing.assert_close(score, alpha.expand(1, 2))
         wide = RenderConfig(samples_per_ray=21, occlusion_epsilon=0.15)
