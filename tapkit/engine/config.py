@@ -84,6 +84,10 @@ class TrainConfig:
     count_map_sampling: bool = True  # favour pixels with few valid correspondences
     tool_point_share: float = 0.0  # share of each pair's flow points drawn on tool pixels
     #                                (reference 0: tools get points only by their area)
+    tool_flow_max_interval: int | None = None  # flow targets of tool pixels count as valid
+    #                 only for |i - j| <= this (null: any interval, as the reference). Optical
+    #                 flow on fast, blurred instruments is wrong at long intervals even where
+    #                 it passes the cycle check; there the mask, rigidity and match terms lead
     match_min_score: float = 0.0  # matches with a lower score are not used (SM LoFTR: 0.5)
     match_decay: bool = False  # match points get the pair's interval decay (reference: yes,
     #                            which mutes the long-term loss where it matters, REFERENCE 7.7)

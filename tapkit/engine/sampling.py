@@ -14,7 +14,8 @@ crashes removed:
 4. match points: the last ``match_fraction`` of each pair's points are long-range matches of
    the pair, with replacement when there are fewer than needed; a pair without matches keeps
    flow points there (the reference's ``np.random.choice(0, 64)`` raised);
-5. ``flow_valid`` = adjacent OR cycle-consistent OR occluded-but-reliable (True for matches);
+5. ``flow_valid`` = adjacent OR cycle-consistent OR occluded-but-reliable (True for matches),
+   and, with ``tool_flow_max_interval``, False for tool pixels of pairs further apart;
    ``weight`` = the pair's interval decay ``cos((|i-j|-1)/M_int * pi/2)`` (matches: 1, unless
    ``match_decay``);
 6. ``tool_i`` from the masks, ``tool_field_j`` the mask-loss target of frame j, precomputed once
@@ -346,6 +347,9 @@ class PairSampler:
         flow_valid = (bits != 0) | (interval == 1).unsqueeze(1)
         rgb_i = self.rgb[frames_i.unsqueeze(1), pixels].to(torch.float32) / 255.0
         tool_i = self.tool[frames_i.unsqueeze(1), pixels]
+        limit = self.train.tool_flow_max_interval
+        if limit is not None and self.has_masks:
+            flow_valid &= (tool_i < 0.5) | (interval <= limit).unsqueeze(1)
         weight = w_pair.unsqueeze(1).expand(num_pairs, num_points).clone()
         is_match = torch.zeros((num_pairs, num_points), dtype=torch.bool)
         if self.num_match_points:

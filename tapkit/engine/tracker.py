@@ -136,7 +136,13 @@ def check_checkpoint(path: Path, expected: str) -> None:
     """Refuse a checkpoint made with a different configuration (weights-only load)."""
     import torch
 
-    checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    try:
+        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as error:  # truncated by hand, another program's file, ...
+        raise ConfigError(
+            f"cannot read the checkpoint {path} to resume from: {error}",
+            hint="delete it to start afresh, or set train.resume=false",
+        ) from None
     found = checkpoint.get("tapkit", {}).get("fingerprint")
     if found != expected:
         raise ConfigError(

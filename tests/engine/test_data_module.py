@@ -259,3 +259,18 @@ def test_sampling_is_cheap(fake_supervision, test_train, test_loss):
     for index in range(50):
         sampler.sample(index)
     assert np.isfinite(sampler.sample(49).xy_j.numpy()).all()
+
+
+def test_tool_flow_max_interval(fake_supervision, test_train, test_loss):
+    train = dataclasses.replace(test_train, tool_point_share=0.5, tool_flow_max_interval=1,
+                                start_interval=5)
+    sampler = _sampler(fake_supervision, train, dataclasses.replace(test_loss, match_fraction=0))
+    seen_long_tool = False
+    for index in range(10):
+        batch = sampler.sample(index)
+        long = ((batch.frames_j - batch.frames_i).abs() > 1)[:, None].expand_as(batch.tool_i)
+        tool = batch.tool_i > 0.5
+        assert not batch.flow_valid[tool & long].any()
+        seen_long_tool |= bool((tool & long).any())
+        assert batch.flow_valid[tool & ~long].all()
+    assert seen_long_tool

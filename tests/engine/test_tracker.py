@@ -119,3 +119,11 @@ def test_trainer_options():
     assert auto["accelerator"] == "gpu" and auto["devices"] == [1]
     with pytest.raises(ConfigError, match="no option"):
         trainer_options(OmegaConf.create({"trainer": {"gpus": 2}}), "cpu", train)
+
+
+def test_unreadable_checkpoint_is_a_clear_error(make_context, tiny_scene, tmp_path):
+    run_dir = tmp_path / "run"
+    (run_dir / "checkpoints").mkdir(parents=True)
+    (run_dir / "checkpoints" / "last.ckpt").write_bytes(b"not a checkpoint")
+    with pytest.raises(ConfigError, match="cannot read the checkpoint"):
+        _track(make_context(run_dir), tiny_scene)
