@@ -9,11 +9,11 @@ preprocess:
   match_budget: 400
 train:
   seed: ${seed}              # the run seed (top-level `seed`)
-  steps: 1500
+  steps: 1000               # bf16 step measured 0.47 s on a quiet 2-core machine: ~8 min
   pairs_per_step: 8
   points_per_pair: 128
   start_interval: 8
-  interval_growth: 0.02      # reaches the 40-frame demo's 39 frames at step 1550
+  interval_growth: 0.031     # reaches the 40-frame demo's 39 frames at step 1000
   precision: bf16-mixed
   checkpoint_every: 250
   log_every: 25
