@@ -1,7 +1,8 @@
 # @package _global_
-# CPU-sized (the default preset): the 40-frame 320x256 demo runs end to end (preprocessing,
-# training, inference) in under 10 minutes on 2 CPU cores (docs/results.md has the measured
-# time). Widths 128, 8 pairs x 128 points x 16 samples, bf16 autocast (AMX on recent Xeons).
+# CPU-sized (the default preset): the 40-frame 320x256 demo end to end (preprocessing,
+# training, inference) within 10 minutes on 2 CPU cores is the aim: 1000 steps at the measured
+# 0.47 s bf16 step (docs/results.md). Widths 128, 8 pairs x 128 points x 16 samples, bf16
+# autocast (AVX-512 BF16 / AMX where the CPU has them).
 #   python -m tapkit +method=surgmotion flow=dis matcher=sift mask=files
 #   python -m tapkit +method=omnimotion
 preprocess:
