@@ -89,6 +89,11 @@ class TrainConfig:
     #                 flow on fast, blurred instruments is wrong at long intervals even where
     #                 it passes the cycle check; there the mask, rigidity and match terms lead
     match_min_score: float = 0.0  # matches with a lower score are not used (SM LoFTR: 0.5)
+    match_pair_share: float = 0.0  # share of each step's pairs drawn uniformly among the pairs
+    #                                that have matches, whatever their interval (reference 0:
+    #                                matches are used only when the curriculum draws such a pair)
+    tool_match_share: float = 0.0  # share of a pair's match points drawn among its matches
+    #                                that start on a tool pixel (when it has any; reference 0)
     match_decay: bool = False  # match points get the pair's interval decay (reference: yes,
     #                            which mutes the long-term loss where it matters, REFERENCE 7.7)
     preload_max_mb: int = 3072  # preload flows (torch, in RAM) when they fit; else load lazily

@@ -13,7 +13,10 @@ crashes removed:
    1/sqrt(count_map + 1); optionally a share of them on tool pixels (``tool_point_share``);
 4. match points: the last ``match_fraction`` of each pair's points are long-range matches of
    the pair, with replacement when there are fewer than needed; a pair without matches keeps
-   flow points there (the reference's ``np.random.choice(0, 64)`` raised);
+   flow points there (the reference's ``np.random.choice(0, 64)`` raised). Optionally
+   ``match_pair_share`` of the pairs are drawn among the pairs that have matches, whatever
+   their interval, and ``tool_match_share`` of a pair's match points among its matches that
+   start on a tool;
 5. ``flow_valid`` = adjacent OR cycle-consistent OR occluded-but-reliable (True for matches),
    and, with ``tool_flow_max_interval``, False for tool pixels of pairs further apart;
    ``weight`` = the pair's interval decay ``cos((|i-j|-1)/M_int * pi/2)`` (matches: 1, unless
@@ -137,12 +140,16 @@ class _FlowTable:
 
 class _MatchTable:
     """Every pair's long-range matches, concatenated: ``xy_i``/``xy_j`` float32 [M_total, 2],
-    with ``start[i, j]`` and ``count[i, j]`` (long [T, T]) into them."""
+    with ``start[i, j]`` and ``count[i, j]`` (long [T, T]) into them. Within a pair, matches
+    that start on a tool pixel of frame i (``masks``, nearest pixel) come first:
+    ``tool_count[i, j]`` of them."""
 
-    def __init__(self, supervision: Any, min_score: float, width: int, height: int) -> None:
+    def __init__(self, supervision: Any, min_score: float, width: int, height: int,
+                 masks: np.ndarray | None = None) -> None:
         num_frames = int(supervision.num_frames)
         self.start = torch.zeros((num_frames, num_frames), dtype=torch.long)
         self.count = torch.zeros((num_frames, num_frames), dtype=torch.long)
+        self.tool_count = torch.zeros((num_frames, num_frames), dtype=torch.long)
         pairs = list(supervision.match_pairs()) if hasattr(supervision, "match_pairs") else []
         xy_i, xy_j, offset = [], [], 0
         for i, j in pairs:
@@ -158,8 +165,15 @@ class _MatchTable:
             m = int(keep.sum())
             if m == 0:
                 continue
-            xy_i.append(a[keep])
-            xy_j.append(b[keep])
+            a, b = a[keep], b[keep]
+            if masks is not None:
+                px = np.clip(np.rint(a).astype(np.int64), 0, [width - 1, height - 1])
+                on_tool = masks[i][px[:, 1], px[:, 0]]
+                order = np.argsort(~on_tool, kind="stable")
+                a, b = a[order], b[order]
+                self.tool_count[i, j] = int(on_tool.sum())
+            xy_i.append(a)
+            xy_j.append(b)
             self.start[i, j], self.count[i, j] = offset, m
             offset += m
         self.total = offset
@@ -287,7 +301,11 @@ class PairSampler:
             self.tool = torch.zeros((self.num_frames, hw))
             self.tool_field = None
 
-        self.matches = _MatchTable(supervision, train.match_min_score, self.width, self.height)
+        self.matches = _MatchTable(supervision, train.match_min_score, self.width, self.height,
+                                   masks if self.has_masks else None)
+        # Pairs with matches and flow, for train.match_pair_share.
+        has = (self.matches.count > 0) & self.available
+        self.match_pairs = torch.nonzero(has)  # long [P_m, 2]
         self.num_match_points = (
             int(round(train.points_per_pair * loss.match_fraction)) if self.matches.total else 0
         )
@@ -337,8 +355,13 @@ class PairSampler:
         prob_j, prob_i = self.probabilities(max_int)
         frames_i = torch.multinomial(prob_i, num_pairs, replacement=True, generator=g)
         frames_j = torch.multinomial(prob_j[frames_i], 1, generator=g).squeeze(1)
+        num_long = int(round(self.train.match_pair_share * num_pairs))
+        if num_long and self.num_match_points and len(self.match_pairs):
+            pick = torch.randint(len(self.match_pairs), (num_long,), generator=g)
+            frames_i[:num_long], frames_j[:num_long] = self.match_pairs[pick].unbind(1)
         interval = (frames_j - frames_i).abs()
-        w_pair = pair_weight(interval, max_int)
+        # Pairs drawn among the match pairs may lie beyond the curriculum: clamp the decay.
+        w_pair = pair_weight(interval.clamp(max=max_int), max_int)
 
         pixels = self._flow_pixels(frames_i, num_points, g)
         flow, bits = self.flows.gather(frames_i, frames_j, pixels)
@@ -400,12 +423,15 @@ class PairSampler:
         tail = slice(xy_i.shape[1] - need, xy_i.shape[1])
         counts = self.matches.count[frames_i, frames_j]
         starts = self.matches.start[frames_i, frames_j]
+        tools = self.matches.tool_count[frames_i, frames_j]
+        need_tool = int(round(self.train.tool_match_share * need))
         for b in torch.nonzero(counts > 0).flatten().tolist():
-            count = int(counts[b])
-            if count >= need:
-                pick = torch.randperm(count, generator=g)[:need]
-            else:
-                pick = torch.randint(count, (need,), generator=g)
+            count, tool_count = int(counts[b]), int(tools[b])
+            n_tool = need_tool if tool_count else 0
+            pick = torch.cat([
+                _draw(tool_count, n_tool, g),  # tool matches are the pair's first
+                _draw(count, need - n_tool, g),
+            ])
             rows = int(starts[b]) + pick
             a, target = self.matches.xy_i[rows], self.matches.xy_j[rows]
             frame = int(frames_i[b])
@@ -415,6 +441,16 @@ class PairSampler:
             weight[b, tail] = w_pair[b] if self.train.match_decay else 1.0
             flow_valid[b, tail] = True
             is_match[b, tail] = True
+
+
+def _draw(population: int, count: int, g: torch.Generator) -> torch.Tensor:
+    """``count`` indices into ``range(population)``: without replacement when there are
+    enough, with replacement otherwise (long [count]; empty when either is 0)."""
+    if count <= 0 or population <= 0:
+        return torch.zeros(0, dtype=torch.long)
+    if population >= count:
+        return torch.randperm(population, generator=g)[:count]
+    return torch.randint(population, (count,), generator=g)
 
 
 class PairStream(torch.utils.data.IterableDataset):

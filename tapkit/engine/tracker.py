@@ -71,12 +71,15 @@ def configs_of(cfg: DictConfig) -> tuple[TrainConfig, LossConfig, RenderConfig]:
 def fingerprint(cfg: DictConfig, train: TrainConfig, loss: LossConfig, render: RenderConfig,
                 num_frames: int, height: int, width: int) -> str:
     """A hash of everything a checkpoint's training depends on (not the options that only
-    affect logging, checkpoint frequency or resuming)."""
+    affect logging, checkpoint frequency, resuming or inference)."""
     train_part = {k: v for k, v in asdict(train).items()
                   if k not in ("checkpoint_every", "log_every", "resume", "resume_from",
                                "num_workers", "preload_max_mb", "lazy_cache_pairs")}
+    # Inference-only render options do not change what was trained.
+    render_part = {k: v for k, v in asdict(render).items()
+                   if k not in ("max_weight_inference", "occlusion_epsilon")}
     parts = {
-        "train": train_part, "loss": asdict(loss), "render": asdict(render),
+        "train": train_part, "loss": asdict(loss), "render": render_part,
         "deformation": _plain(cfg.get("deformation")), "rigidity": _plain(cfg.get("rigidity")),
         "flow": _plain(cfg.get("flow")), "matcher": _plain(cfg.get("matcher")),
         "mask": _plain(cfg.get("mask")), "preprocess": _plain(cfg.get("preprocess")),

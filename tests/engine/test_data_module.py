@@ -274,3 +274,32 @@ def test_tool_flow_max_interval(fake_supervision, test_train, test_loss):
         seen_long_tool |= bool((tool & long).any())
         assert batch.flow_valid[tool & ~long].all()
     assert seen_long_tool
+
+
+def test_match_pair_share_draws_long_range_pairs(test_train, test_loss):
+    supervision = FakeSupervision(num_frames=8, match_counts={(0, 7): 20, (7, 1): 20})
+    train = dataclasses.replace(test_train, start_interval=1, interval_growth=0.0,
+                                match_pair_share=0.5)
+    sampler = _sampler(supervision, train, test_loss)
+    for index in range(5):
+        batch = sampler.sample(index)
+        long = batch.frames_i[:2].tolist(), batch.frames_j[:2].tolist()
+        for i, j in zip(*long):
+            assert (i, j) in supervision.match_counts  # beyond the curriculum's interval 1
+        assert batch.is_match[:2].any(dim=1).all()
+        assert ((batch.frames_i[2:] - batch.frames_j[2:]).abs() == 1).all()
+        assert (batch.weight > 0).all()
+
+
+def test_tool_match_share(test_train, test_loss):
+    supervision = FakeSupervision(num_frames=3, match_counts={(0, 1): 200, (1, 0): 200})
+    train = dataclasses.replace(test_train, start_interval=1, interval_growth=0.0,
+                                tool_match_share=0.5)
+    sampler = _sampler(supervision, train, test_loss)
+    batch = sampler.sample(0)
+    need = sampler.num_match_points
+    on_tool = batch.tool_i[batch.is_match].reshape(-1, need)
+    assert (on_tool[:, : need // 2] > 0.5).all()  # the tool share comes first
+    plain = _sampler(supervision, dataclasses.replace(train, tool_match_share=0.0), test_loss)
+    share = plain.sample(0).tool_i[plain.sample(0).is_match].mean()
+    assert on_tool.mean() > share
