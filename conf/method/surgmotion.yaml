@@ -2,7 +2,8 @@
 # SurgMotion (Zhan et al. 2024): OmniMotion + a tool-mask loss, an as-rigid-as-possible
 # prior over K-means motion clusters of tool points, and a long-term loss on long-range
 # matches. The paper's components: RAFT flow, LoFTR matches, SAM/MedSAM masks (each falls
-# back to dis / sift / color, with a recorded warning, when its checkpoint is not on disk).
+# back to dis / sift / the clip's masks or color, with a recorded warning, when its
+# checkpoint is not on disk).
 #   python -m tapkit +method=surgmotion
 #   python -m tapkit +method=surgmotion flow=dis matcher=sift mask=files   (weight-free)
 #   python -m tapkit +method=surgmotion +experiment=reference              (the released code)
