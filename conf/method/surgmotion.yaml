@@ -20,15 +20,18 @@ defaults:
   - override /rigidity: kmeans_arap
 
 loss:
-  mask:                 # paper weight 1; reference: a step at 20 % of the run
-    value: 1.0
+  # The mask loss and ARAP are in normalised image units (1 px = 2 / (W - 1), 0.006 at 320 px):
+  # the paper's weight 1 would leave them ~100x weaker than the pixel flow loss; 100 makes a
+  # tool point 1 px off its tool cost about what 1 px of flow error costs (docs/methods.md).
+  mask:                 # reference: weight 1 as a step at 20 % of the run
+    value: 100.0
     start: 0.02
     end: 0.1
-  rigidity:             # paper weight 1; reference: a step at 20 % (and no gradient)
-    value: 1.0
+  rigidity:             # reference: weight 1 as a step at 20 % (and no gradient)
+    value: 100.0
     start: 0.02
     end: 0.1
-  long_term:            # paper weight 0.3 from the first step
+  long_term:            # paper weight 0.3 from the first step (pixels, like the flow loss)
     value: 0.3
     start: 0.0
     end: 0.0
@@ -36,4 +39,7 @@ loss:
   mask_loss: distance
   flow_validity: and
 train:
-  tool_point_share: 0.25
+  tool_point_share: 0.25      # a quarter of each pair's flow points on the tools
+  tool_flow_max_interval: 2   # flow on instruments is wrong further apart (docs/methods.md)
+  tool_match_share: 0.5       # half of a pair's match points on tools, when it has some
+  match_pair_share: 0.25      # a quarter of the pairs drawn among the long-range match pairs

@@ -1,22 +1,28 @@
 # @package _global_
 # CPU-sized (the default preset): the 40-frame 320x256 demo end to end (preprocessing,
-# training, inference) within 10 minutes on 2 CPU cores is the aim: 1000 steps at the measured
-# 0.47 s bf16 step (docs/results.md). Widths 128, 8 pairs x 128 points x 16 samples, bf16
-# autocast (AVX-512 BF16 / AMX where the CPU has them).
+# training, inference) within 10 minutes on 2 CPU cores (docs/results.md has the measured
+# time): 800 steps at the measured 0.47 s bf16 step is ~6.5 min of training, the rest is
+# preprocessing (~50 s), loading the flows (~15 s) and start-up. Widths 128, 8 pairs x 128
+# points x 16 samples, bf16 autocast (AVX-512 BF16 / AMX where the CPU has them).
+# The learning rates are 10x the reference's, which are tuned for 100k steps: at 500 steps on
+# 20 demo frames omnimotion's tissue AJ is 36.9 at 1x, 73.8 at 5x, 78.5 at 10x (docs/results.md).
 #   python -m tapkit +method=surgmotion flow=dis matcher=sift mask=files
 #   python -m tapkit +method=omnimotion
 preprocess:
   matcher_pairs: budget
-  match_budget: 400
+  match_budget: 300          # matched pairs (SIFT: ~70 ms per pair here)
 train:
   seed: ${seed}              # the run seed (top-level `seed`)
-  steps: 1000               # bf16 step measured 0.47 s on a quiet 2-core machine: ~8 min
+  steps: 800
   pairs_per_step: 8
   points_per_pair: 128
   start_interval: 8
-  interval_growth: 0.031     # reaches the 40-frame demo's 39 frames at step 1000
+  interval_growth: 0.04      # reaches the 40-frame demo's 39 frames at step 775
+  lr_code: 0.01
+  lr_deform: 0.001
+  lr_field: 0.003
   precision: bf16-mixed
-  checkpoint_every: 250
+  checkpoint_every: 200
   log_every: 25
 render:
   samples_per_ray: 16
