@@ -44,7 +44,9 @@ def test_surgmotion_with_command_line_choices(composer):
     assert (cfg.flow.name, cfg.matcher.name, cfg.mask.name) == ("dis", "sift", "files")
     assert (cfg.tracker.name, cfg.rigidity.name, cfg.deformation.name) == (
         "tto", "kmeans_arap", "realnvp")
-    assert _weights(cfg) == (1.0, 1.0, 0.3)
+    # The mask and ARAP terms are in normalised image units, weighted to match pixel flow
+    # (docs/methods.md "Tool supervision"); long-term is in pixels at the paper's 0.3.
+    assert _weights(cfg) == (100.0, 100.0, 0.3)
     # tapkit's defaults, not the released code's.
     assert cfg.loss.mask_loss == "distance" and cfg.loss.flow_validity == "and"
     assert cfg.rigidity.differentiable is True and cfg.rigidity.form == "distance"
@@ -106,13 +108,15 @@ def test_ablation_grid_is_six_distinct_runs(composer):
     (sweep,) = sweeps
     options = [str(v) for v in sweep.sweep_iterator()]
     assert tuple(options) == ABLATION_ROWS
+    method = _weights(composer(["+method=surgmotion", *WEIGHT_FREE]))
     combos = set()
     for option in options:
         row = composer(["+method=surgmotion", *WEIGHT_FREE, f"{sweep.get_key_element()}={option}"])
         mask, rigidity, long_term = _weights(row)
         combos.add((mask > 0, rigidity > 0, long_term > 0))
         # "on" keeps the method's weight.
-        assert mask in (0.0, 1.0) and rigidity in (0.0, 1.0) and long_term in (0.0, 0.3)
+        for weight, on in zip((mask, rigidity, long_term), method):
+            assert weight in (0.0, on)
     assert combos == {
         (False, False, False), (True, False, False), (True, True, False),
         (True, False, True), (False, True, True), (True, True, True),
