@@ -7,10 +7,14 @@ Usage::
     python -m tapkit.bench --methods flow_chain,surgmotion --suite surgicalmotion --root DATA \\
         --out bench/sm --launcher submitit_slurm hydra.launcher.partition=gpu trainer=gpu
     python -m tapkit.bench --methods flow_chain --suite tapvid --path tapvid_davis.pkl --out bench/davis
+    python -m tapkit.bench --methods flow_chain,omnimotion,surgmotion --ablations --suite synthetic \
+        --seeds 0 --difficulties medium --out bench/all flow=dis matcher=sift mask=files
 
 Runs go to ``OUT/runs/launch-NNN/<job num>/`` (one sweep dir per launch); finished runs
 (``metrics.json`` present, same overrides) are never launched again, so rerunning the same
 command resumes an interrupted benchmark and adding a method runs only that method. Then
+``--ablations`` adds Table III's rows (the method with each of the tool-mask, ARAP and
+long-term terms on or off, ``+experiment/ablation=<row>``) on every clip. Then
 ``OUT/tables/`` (Tables I-III and per-video results, markdown and CSV), ``OUT/plots/``
 (per-video metric plots), ``OUT/compare/<clip>.mp4`` (methods side by side) and
 ``OUT/benchmark.md`` (everything in one page). Extra ``key=value`` arguments go to every run
@@ -29,6 +33,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+from tapkit.bench.ablation import ablation_table
 from tapkit.bench.collect import (
     RunRecord,
     find_runs,
@@ -39,11 +44,13 @@ from tapkit.bench.collect import (
     records_for_jobs,
 )
 from tapkit.bench.suite import (
+    ABLATION_ROWS,
     LAUNCHERS,
     SUITES,
     Case,
     Job,
     LaunchOptions,
+    ablation_jobs,
     build_jobs,
     check_launcher_installed,
     multirun_command,
@@ -57,7 +64,6 @@ from tapkit.bench.tables import (
     CHALLENGING_THRESHOLD,
     DEFAULT_BASELINE,
     Table,
-    ablation_table,
     challenging_table,
     main_table,
     per_video_table,
@@ -85,6 +91,20 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         "--methods",
         required=True,
         help="comma-separated +method options, e.g. flow_chain,omnimotion,surgmotion",
+    )
+    parser.add_argument(
+        "--ablations",
+        nargs="?",
+        const=",".join(ABLATION_ROWS),
+        default=None,
+        metavar="ROWS",
+        help="also run Table III's ablation rows on every clip (default all six: "
+        f"{','.join(ABLATION_ROWS)})",
+    )
+    parser.add_argument(
+        "--ablation-method",
+        default="surgmotion",
+        help="the method whose terms the ablations switch (default surgmotion)",
     )
     parser.add_argument("--suite", required=True, choices=SUITES, help="which clips")
     parser.add_argument("--out", required=True, help="benchmark folder (runs, tables, plots)")
@@ -272,8 +292,13 @@ def write_outputs(
     threshold: float,
     videos: bool = True,
     codec: str = "auto",
+    ablation_records: Sequence[RunRecord] = (),
 ) -> list[Table]:
-    """Tables, plots, comparison videos and OUT/benchmark.md from the chosen runs."""
+    """Tables, plots, comparison videos and OUT/benchmark.md from the chosen runs.
+
+    ``records`` are the methods' runs (Tables I and II, plots, videos); ``ablation_records``
+    the ablation rows' runs (Table III, left out when there are none).
+    """
     from tapkit.viz import plot_per_video_metrics
     from tapkit.viz.plots import metric_label
 
@@ -282,7 +307,7 @@ def write_outputs(
         main_table(records, methods),
         challenging_table(records, methods, baseline, threshold),
     ]
-    ablations = ablation_table(records)
+    ablations = ablation_table([r.run_dir for r in ablation_records]) if ablation_records else None
     if ablations is not None:
         tables.append(ablations)
     stems = ["table1_main", "table2_challenging", "table3_ablation"]
@@ -326,16 +351,25 @@ def run_benchmark(args: argparse.Namespace, program: Sequence[str] | None = None
     methods = _split_list(args.methods)
     task_overrides, hydra_overrides = split_overrides(args.overrides)
     common = ([f"preset={args.preset}"] if args.preset else []) + task_overrides
-    jobs = build_jobs(methods, suite_cases(args), common)
+    cases = suite_cases(args)
+    jobs = build_jobs(methods, cases, common)
+    ablations = (
+        ablation_jobs(args.ablation_method, cases, common, _split_list(args.ablations))
+        if args.ablations is not None
+        else []
+    )
+    # An ablation row that is a method's own job ("all") runs once.
+    every_job = list({job.key: job for job in [*jobs, *ablations]}.values())
     out = Path(args.out).expanduser().resolve()
     runs = out / "runs"
-    missing = missing_jobs(jobs, find_runs(runs))
+    missing = missing_jobs(every_job, find_runs(runs))
     log.info(
-        "%d jobs (%d methods x %d clips): %d finished, %d to run",
-        len(jobs),
+        "%d jobs (%d methods x %d clips, %d ablation runs): %d finished, %d to run",
+        len(every_job),
         len(methods),
-        len(jobs) // max(1, len(methods)),
-        len(jobs) - len(missing),
+        len(cases),
+        len(ablations),
+        len(every_job) - len(missing),
         len(missing),
     )
     commands: list[list[str]] = []
@@ -352,10 +386,11 @@ def run_benchmark(args: argparse.Namespace, program: Sequence[str] | None = None
         check_launcher_installed(args.launcher)
         commands = launch(missing, runs, options)
     records = find_runs(runs)
-    still_missing = missing_jobs(jobs, records)
+    still_missing = missing_jobs(every_job, records)
     chosen = records_for_jobs(jobs, records)
+    chosen_ablations = records_for_jobs(ablations, records)
     out.mkdir(parents=True, exist_ok=True)
-    _write_plan(out, args, jobs, commands, still_missing)
+    _write_plan(out, args, every_job, commands, still_missing)
     if not chosen:
         log.error("no finished run to build tables from (see the run logs under %s)", runs)
         return 1
@@ -367,6 +402,7 @@ def run_benchmark(args: argparse.Namespace, program: Sequence[str] | None = None
         args.threshold,
         videos=not args.no_videos,
         codec=args.codec,
+        ablation_records=chosen_ablations,
     )
     for table in tables:
         print(table.to_markdown())

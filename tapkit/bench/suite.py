@@ -257,6 +257,44 @@ def build_jobs(
     ]
 
 
+#: Table III's rows, the paper's order: the ``+experiment/ablation`` options
+#: (conf/experiment/ablation/*.yaml). "all" is the method itself.
+ABLATION_ROWS = ("none", "mask", "mask_arap", "mask_lt", "arap_lt", "all")
+
+
+def ablation_jobs(
+    method: str,
+    cases: Sequence[Case],
+    common: Sequence[str] = (),
+    rows: Sequence[str] = ABLATION_ROWS,
+) -> list[Job]:
+    """The ablation rows of ``method`` on every case (Table III).
+
+    Row "all" is the method's own job (the same overrides as :func:`build_jobs` gives it), so
+    a benchmark that runs the method anyway does not run it twice; every other row adds
+    ``+experiment/ablation=<row>``.
+
+    >>> [j.overrides[2:] for j in ablation_jobs("surgmotion", [Case("c", ("data=demo",))],
+    ...                                           rows=("none", "all"))]
+    [('+experiment/ablation=none',), ()]
+    """
+    unknown = [row for row in rows if row not in ABLATION_ROWS]
+    if unknown:
+        raise ConfigError(
+            f"unknown ablation row(s) {', '.join(unknown)}",
+            hint=f"choose from {', '.join(ABLATION_ROWS)}",
+        )
+    jobs = []
+    for case in cases:
+        for row in rows:
+            extra = () if row == "all" else (f"+experiment/ablation={row}",)
+            jobs.append(
+                Job(method=method, case=case,
+                    overrides=(f"+method={method}", *case.overrides, *extra, *common))
+            )
+    return jobs
+
+
 def product_blocks(jobs: Sequence[Job]) -> list[dict[str, list[str]]]:
     """Split jobs into blocks that are each a cartesian product of override values.
 

@@ -6,7 +6,7 @@
 - Table II: the same on the *challenging cases*, the videos where a baseline's δ_avg on tools
   is under 75 % (REFERENCE.md §6; the baseline is the paper's chained-flow "RAFT" row,
   ``flow_chain`` here).
-- Table III: the ablations, built by :mod:`tapkit.bench.ablation` (see :func:`ablation_table`).
+- Table III: the ablations, built by :func:`tapkit.bench.ablation.ablation_table`.
 
 Values are shown in percent (one decimal in markdown, two in CSV), as in the paper; the
 per-video CSV keeps metrics.json's fractions.
@@ -225,52 +225,6 @@ def per_video_table(records: Sequence[RunRecord]) -> Table:
         for r in sorted(records, key=lambda r: (str(r.sequence), str(r.method)))
     ]
     return Table("Per-video results", columns, rows, percent_columns=set(range(2, len(columns))))
-
-
-def ablation_table(records: Sequence[RunRecord]) -> Table | None:
-    """Table III, from :mod:`tapkit.bench.ablation` (owned there; this only adapts).
-
-    Calls ``tapkit.bench.ablation.ablation_table(run_dirs)`` with the run dirs of ``records``
-    and accepts a :class:`Table`, an object with ``to_markdown()`` (and optionally
-    ``to_csv()``), or a markdown string.
-
-    Returns:
-        The table, or None (logged) when that module or function is not there, or builds
-        nothing from these runs.
-    """
-    try:
-        from tapkit.bench import ablation
-    except ImportError:
-        log.info("Table III skipped: tapkit.bench.ablation is not available")
-        return None
-    build = getattr(ablation, "ablation_table", None)
-    if not callable(build):
-        log.info("Table III skipped: tapkit.bench.ablation has no ablation_table()")
-        return None
-    result = build([r.run_dir for r in records])
-    if result is None or isinstance(result, Table):
-        return result
-    if isinstance(result, str):
-        return _TextTable(result, "")
-    if hasattr(result, "to_markdown"):
-        csv_text = result.to_csv() if hasattr(result, "to_csv") else ""
-        return _TextTable(str(result.to_markdown()), str(csv_text or ""))
-    log.warning("Table III skipped: ablation_table() returned a %s", type(result).__name__)
-    return None
-
-
-class _TextTable(Table):
-    """A table already rendered elsewhere (Table III from tapkit.bench.ablation)."""
-
-    def __init__(self, markdown: str, csv_text: str) -> None:
-        super().__init__("Table III: ablations", [], [])
-        self._markdown, self._csv = markdown, csv_text
-
-    def to_markdown(self) -> str:
-        return self._markdown if self._markdown.endswith("\n") else self._markdown + "\n"
-
-    def to_csv(self) -> str:
-        return self._csv
 
 
 def write_table(table: Table, folder: str | os.PathLike, stem: str) -> list[Path]:

@@ -11,6 +11,7 @@ import csv
 import io
 import json
 import math
+import shutil
 import sys
 import textwrap
 from pathlib import Path
@@ -47,6 +48,7 @@ from tapkit.bench.tables import (
     per_video_table,
     write_table,
 )
+from tapkit.config import conf_dir
 from tapkit.errors import ConfigError
 from tapkit.types import Clip
 
@@ -392,9 +394,11 @@ SCORES = {"flow_chain": 0.6, "omnimotion": 0.7, "surgmotion": 0.9}
 def main(cfg):
     out = Path(HydraConfig.get().runtime.output_dir)
     method = HydraConfig.get().runtime.choices["method"]
+    # Each tool term switched off (an ablation row) costs 0.05.
+    off = sum(cfg.loss[t].value == 0 for t in ("mask", "rigidity", "long_term")) if "loss" in cfg else 0
     with open(os.environ["FAKE_TAPKIT_LOG"], "a") as log:
-        log.write(f"{method} {cfg.data.seed} {cfg.data.difficulty}\\n")
-    base = SCORES[method] - 0.1 * cfg.data.seed
+        log.write(f"{method} {cfg.data.seed} {cfg.data.difficulty} off={off}\\n")
+    base = SCORES[method] - 0.1 * cfg.data.seed - 0.05 * off
     group = {k: base for k in ("average_jaccard", "average_pts_within_thresh",
                                "occlusion_accuracy")}
     name = f"synthetic_seed{cfg.data.seed}_{cfg.data.difficulty}"
@@ -431,10 +435,23 @@ def fake_tapkit(tmp_path, monkeypatch):
         """)
     )
     (app / "conf" / "data" / "demo.yaml").write_text("kind: demo\nseed: 0\ndifficulty: medium\n")
-    for method in ("flow_chain", "omnimotion", "surgmotion"):
+    for method in ("flow_chain", "omnimotion"):
         (app / "conf" / "method" / f"{method}.yaml").write_text(
             f"# @package _global_\ntracker: {method}\n"
         )
+    # SurgMotion as Table III reads a run: a TTO tracker, its components and term weights;
+    # the ablation rows are tapkit's own files.
+    (app / "conf" / "method" / "surgmotion.yaml").write_text(
+        textwrap.dedent("""\
+        # @package _global_
+        tracker: {name: tto}
+        mask: {name: files}
+        rigidity: {name: kmeans_arap}
+        matcher: {name: sift}
+        loss: {mask: {value: 100.0}, rigidity: {value: 100.0}, long_term: {value: 0.3}}
+        """)
+    )
+    shutil.copytree(conf_dir() / "experiment" / "ablation", app / "conf" / "experiment" / "ablation")
     calls = tmp_path / "calls.txt"
     calls.touch()
     monkeypatch.setenv("FAKE_TAPKIT_LOG", str(calls))
@@ -465,10 +482,10 @@ class TestEndToEnd:
         args = parse_args(_bench(out, "flow_chain,surgmotion", "--launcher", "basic"))
         assert run_benchmark(args, program=program) == 0
         assert sorted(calls.read_text().split("\n")[:-1]) == [
-            "flow_chain 0 easy",
-            "flow_chain 1 easy",
-            "surgmotion 0 easy",
-            "surgmotion 1 easy",
+            "flow_chain 0 easy off=0",
+            "flow_chain 1 easy off=0",
+            "surgmotion 0 easy off=0",
+            "surgmotion 1 easy off=0",
         ]
         job_dirs = sorted(p.parent for p in (out / "runs").rglob("metrics.json"))
         assert [p.relative_to(out / "runs").as_posix() for p in job_dirs] == [
@@ -494,16 +511,56 @@ class TestEndToEnd:
         more = parse_args(_bench(out, "flow_chain,omnimotion,surgmotion", "--launcher", "basic"))
         assert run_benchmark(more, program=program) == 0
         assert sorted(calls.read_text().splitlines()[4:]) == [
-            "omnimotion 0 easy",
-            "omnimotion 1 easy",
+            "omnimotion 0 easy off=0",
+            "omnimotion 1 easy off=0",
         ]
         assert (out / "runs" / "launch-002" / "1" / "metrics.json").is_file()
         # an interrupted run (no metrics.json) is the only one relaunched
         (out / "runs" / "launch-001" / "2" / "metrics.json").unlink()
         assert run_benchmark(more, program=program) == 0
-        assert calls.read_text().splitlines()[6:] == ["surgmotion 0 easy"]
+        assert calls.read_text().splitlines()[6:] == ["surgmotion 0 easy off=0"]
         plan = json.loads((out / "bench.json").read_text())
         assert plan["unfinished"] == [] and len(plan["launched"]) == 1
+
+    def test_ablations_add_table3_and_reuse_the_method_run(self, tmp_path, fake_tapkit):
+        program, calls = fake_tapkit
+        out = tmp_path / "bench"
+        args = parse_args(
+            _bench(out, "flow_chain,surgmotion", "--ablations", "--launcher", "basic", "--seeds", "0")
+        )
+        assert run_benchmark(args, program=program) == 0
+        # flow_chain, surgmotion (= row "all") and the five other rows: seven runs, not eight
+        assert sorted(calls.read_text().splitlines()) == sorted(
+            ["flow_chain 0 easy off=0", "surgmotion 0 easy off=0"]
+            + [f"surgmotion 0 easy off={n}" for n in (3, 2, 1, 1, 1)]
+        )
+        table3 = (out / "tables" / "table3_ablation.md").read_text().splitlines()
+        rows = [line for line in table3 if line.startswith("| ✓") or line.startswith("| –")]
+        # the paper's order; each row is one run; tools AJ = 90 - 5 per term off
+        assert [r.split("|")[1:5] for r in rows] == [
+            [" – ", " – ", " – ", " 1 "],
+            [" ✓ ", " – ", " – ", " 1 "],
+            [" ✓ ", " ✓ ", " – ", " 1 "],
+            [" ✓ ", " – ", " ✓ ", " 1 "],
+            [" – ", " ✓ ", " ✓ ", " 1 "],
+            [" ✓ ", " ✓ ", " ✓ ", " 1 "],
+        ]
+        assert [float(r.split("|")[5]) for r in rows] == [75.0, 80.0, 85.0, 85.0, 85.0, 90.0]
+        assert (out / "tables" / "table3_ablation.csv").is_file()
+        # Table I keeps the methods' own runs only
+        table1 = (out / "tables" / "table1_main.md").read_text()
+        assert "| surgmotion | 1 | 90.0 |" in table1
+        # rerunning (or asking for a subset of rows) launches nothing
+        assert run_benchmark(args, program=program) == 0
+        fewer = parse_args(_bench(out, "flow_chain", "--ablations", "none,all", "--seeds", "0",
+                                  "--launcher", "basic"))
+        assert run_benchmark(fewer, program=program) == 0
+        assert len(calls.read_text().splitlines()) == 7
+
+    def test_unknown_ablation_row_is_a_clear_error(self, tmp_path):
+        args = parse_args(_bench(tmp_path / "b", "surgmotion", "--ablations", "mask,nope"))
+        with pytest.raises(ConfigError, match="(?s)nope.*choose from none, mask"):
+            run_benchmark(args)
 
     def test_joblib_launcher_runs_the_sweep(self, tmp_path, fake_tapkit):
         program, calls = fake_tapkit
