@@ -132,3 +132,8 @@ class TTOConfig(ComponentConfig):
     name: str = "tto"
     occlusion_threshold: float = 0.99  # occlusion score above this = occluded (reference 0.99)
     query_batch: int = 256  # query points per inference batch
+    # Occlusion from the tool masks, added to the depth-order test (tapkit.engine.occlusion):
+    # "off" (the reference), "tissue" (tissue points landing on a tool are hidden by it) or
+    # "all" (also tool points landing off every tool). Needs a mask provider.
+    mask_occlusion: str = "off"
+    mask_occlusion_px: int = 2  # margin: tissue inside the mask eroded by it, tools outside dilated

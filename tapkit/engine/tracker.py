@@ -163,8 +163,20 @@ class TTOTracker(Tracker):
         config: :class:`~tapkit.builtin.config.TTOConfig` (occlusion threshold, query batch).
     """
 
+    #: The ``mask_occlusion`` modes.
+    MASK_OCCLUSION = ("off", "tissue", "all")
+
     def __init__(self, config: TTOConfig) -> None:
         super().__init__(config)
+        if config.mask_occlusion not in self.MASK_OCCLUSION:
+            raise ConfigError(
+                f"tracker.mask_occlusion={config.mask_occlusion!r} is not a mode",
+                hint=f"choose one of {', '.join(self.MASK_OCCLUSION)}",
+            )
+        if int(config.mask_occlusion_px) < 0:
+            raise ConfigError(
+                f"tracker.mask_occlusion_px={config.mask_occlusion_px} must be >= 0 (pixels)"
+            )
         #: Extra Lightning callbacks for the next :meth:`track` (tests use it to interrupt).
         self.callbacks: list[Any] = []
         #: The trained module of the last :meth:`track` (for inspection and tests).
@@ -181,7 +193,26 @@ class TTOTracker(Tracker):
         with context.timer.stage("inference"), torch.no_grad():
             xy, score = self._infer(model, queries, supervision, render, context.device)
         occluded = score > self.config.occlusion_threshold
+        occluded |= self._mask_occlusion(xy, queries, supervision)
         return Tracks(xy=xy, occluded=occluded, occlusion_score=score)
+
+    def _mask_occlusion(self, xy: np.ndarray, queries: Queries, supervision: Any) -> np.ndarray:
+        """bool [N, T]: what ``mask_occlusion`` adds (all False when it is off)."""
+        from tapkit.engine.occlusion import mask_occlusion
+
+        mode = self.config.mask_occlusion
+        if mode == "off" or len(queries) == 0:
+            return np.zeros(xy.shape[:2], bool)
+        masks = getattr(supervision, "masks", None)
+        if masks is None:
+            raise ConfigError(
+                f"tracker.mask_occlusion={mode} needs tool masks, but this run has none "
+                "(mask=none)",
+                hint="choose a mask provider (mask=files, mask=color, mask=sam) or set "
+                "tracker.mask_occlusion=off",
+            )
+        return mask_occlusion(xy, queries.xy, queries.t, masks,
+                              tolerance=int(self.config.mask_occlusion_px), tools=mode == "all")
 
     def _infer(self, model, queries: Queries, supervision, render: RenderConfig, device: str):
         import torch
@@ -285,4 +316,6 @@ class TTOTracker(Tracker):
         return loggers
 
     def describe(self) -> dict[str, Any]:
-        return {"name": self.config.name, "occlusion_threshold": self.config.occlusion_threshold}
+        return {"name": self.config.name, "occlusion_threshold": self.config.occlusion_threshold,
+                "mask_occlusion": self.config.mask_occlusion,
+                "mask_occlusion_px": self.config.mask_occlusion_px}
