@@ -38,12 +38,17 @@ loss:
   depth_range: 10.0
   scene_flow: 20.0
   sphere: 0.0
+tracker:
+  mask_occlusion: "off"       # occlusion from depth order only
 rigidity:
   differentiable: false       # computed on detached values: no gradient (7.1)
   form: reference             # |abs(d_a) - abs(d_b)|, a common-translation prior (3.4)
   clusters: 2
 train:
   tool_point_share: 0.0       # tools get points only by their area
+  tool_flow_max_interval: null  # tool flow supervised at every interval
+  tool_match_share: 0.0       # match points drawn without regard to the tools
+  match_pair_share: 0.0       # pairs drawn by the flow statistics only
   match_decay: true           # match points get the interval decay too (7.7)
   match_min_score: 0.5        # LoFTR mconf > 0.5 (meaningful for matcher=loftr)
   count_map_sampling: true

@@ -93,6 +93,9 @@ def test_reference_experiment_sets_every_reproduction_knob(composer):
     assert (cfg.loss.rigidity.start, cfg.loss.rigidity.end) == (0.2, 0.2)
     assert cfg.loss.long_term.value == 0.3 and cfg.loss.long_term.start == 0.0
     assert cfg.train.match_decay is True and cfg.train.tool_point_share == 0.0
+    assert cfg.train.tool_flow_max_interval is None
+    assert cfg.train.tool_match_share == 0.0 and cfg.train.match_pair_share == 0.0
+    assert cfg.tracker.mask_occlusion == "off"
     assert cfg.render.alpha_uses_interval is False and cfg.render.renormalize is False
     # Still command-line choices win.
     cfg = composer(["+method=surgmotion", *WEIGHT_FREE, "+experiment=reference",
