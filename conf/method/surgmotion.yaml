@@ -38,6 +38,10 @@ loss:
   match_fraction: 0.25  # 64 of 256 points per pair are matches, as the reference
   mask_loss: distance
   flow_validity: and
+tracker:
+  # Instruments are in front of the tissue: tissue predicted on a tool is hidden by it
+  # (tapkit.engine.occlusion; the reference has only the depth-order test).
+  mask_occlusion: tissue
 train:
   tool_point_share: 0.25      # a quarter of each pair's flow points on the tools
   tool_flow_max_interval: 2   # flow on instruments is wrong further apart (docs/methods.md)

@@ -306,8 +306,12 @@ class PairSampler:
         # Pairs with matches and flow, for train.match_pair_share.
         has = (self.matches.count > 0) & self.available
         self.match_pairs = torch.nonzero(has)  # long [P_m, 2]
+        # Match points are supervised by the long-term term only (never by flow), so a run
+        # whose long-term weight is 0 draws none: an OmniMotion run or an ablation row without
+        # the term keeps every point for flow instead of wasting a quarter of them.
+        uses_matches = self.matches.total > 0 and float(loss.long_term.value) > 0
         self.num_match_points = (
-            int(round(train.points_per_pair * loss.match_fraction)) if self.matches.total else 0
+            int(round(train.points_per_pair * loss.match_fraction)) if uses_matches else 0
         )
         self._prob_cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pytest
 
-from tapkit.engine.config import LossConfig, TrainConfig
+from tapkit.engine.config import LossConfig, Ramp, TrainConfig
 from tapkit.types import Matches
 
 
@@ -138,7 +138,8 @@ def test_train() -> TrainConfig:
 
 @pytest.fixture
 def test_loss() -> LossConfig:
-    return LossConfig(match_fraction=0.25, mask_loss="reference")
+    # A long-term weight, so the sampler draws match points (it draws none without one).
+    return LossConfig(match_fraction=0.25, mask_loss="reference", long_term=Ramp(0.3, 0.0, 0.0))
 
 
 #: The ``test`` preset's network sizes (conf/preset/test.yaml).

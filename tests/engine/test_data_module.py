@@ -11,7 +11,7 @@ import pytest
 import torch
 from conftest import FakeSupervision, fake_frames
 
-from tapkit.engine.config import TrainConfig
+from tapkit.engine.config import Ramp, TrainConfig
 from tapkit.engine.sampling import PairSampler, PairStream
 from tapkit.engine.schedule import lr_decay_period, max_interval, pair_probabilities, pair_weight
 
@@ -125,6 +125,18 @@ class TestPairSampler:
             assert torch.allclose(batch.weight[flow_points],
                                   w[:, None].expand_as(batch.weight)[flow_points])
             assert (batch.weight[batch.is_match] == 1).all()  # match_decay off
+
+    def test_no_match_points_without_a_long_term_weight(self, test_train, test_loss):
+        # Match points are only supervised by the long-term term: without it (OmniMotion, an
+        # ablation row) every point is a flow point.
+        supervision = FakeSupervision(num_frames=3, match_counts={(0, 1): 40, (1, 0): 3})
+        train = dataclasses.replace(test_train, start_interval=1, interval_growth=0.0)
+        off = dataclasses.replace(test_loss, long_term=Ramp(0.0, 0.0, 0.0))
+        sampler = _sampler(supervision, train, off)
+        assert sampler.num_match_points == 0
+        assert not any(sampler.sample(i).is_match.any() for i in range(10))
+        assert _sampler(supervision, train, test_loss).num_match_points == round(
+            train.points_per_pair * test_loss.match_fraction)
 
     def test_match_split_counts(self, test_train, test_loss):
         # Pairs (0,1)/(1,0) only: 40 matches one way, 3 the other, none for the rest.
