@@ -480,6 +480,48 @@ def mask_loss_distance(
     return (cost * weight).sum() / weight.sum().clamp_min(1e-12)
 
 
+def layer_loss(
+    z_i: torch.Tensor,
+    z_j: torch.Tensor,
+    tool_i_values: torch.Tensor,
+    valid_j: torch.Tensor | None = None,
+    split: float = 1.0,
+    margin: float = 0.1,
+    threshold: float = 0.5,
+) -> torch.Tensor:
+    """tapkit's tool layer prior: instruments in front of the tissue, in every frame.
+
+    Tool points (frame i's mask above ``threshold`` at the query) must have their surface
+    depth at most ``split - margin``, tissue points at least ``split + margin``, both in
+    frame i (``z_i``) and where they map to in frame j (``z_j``): hinge costs, linear in the
+    depth error, mean over the points (frame j's over ``valid_j``). With the two kinds in
+    separate depth slabs, the bijections can move an instrument without dragging the tissue it
+    passes over (they see z), and the depth-order occlusion test can see tissue behind a tool.
+
+    Args:
+        z_i: float [B, N], composited depth of each point in frame i.
+        z_j: float [B, N], its depth mapped to frame j.
+        tool_i_values: float [B, N] in [0, 1], frame i's mask at the query pixels.
+        valid_j: optional bool [B, N], the points whose frame-j depth counts (e.g. in range).
+        split: the depth between the layers (the middle of [min_depth, max_depth]).
+        margin: half the gap kept between them.
+
+    Returns:
+        Scalar: mean cost over frame i's points plus mean over frame j's valid points.
+    """
+    tool = tool_i_values.to(z_i.dtype) > threshold
+
+    def cost(z: torch.Tensor) -> torch.Tensor:
+        return torch.where(tool, F.relu(z - (split - margin)), F.relu((split + margin) - z))
+
+    total = cost(z_i).mean()
+    c_j = cost(z_j)
+    if valid_j is None:
+        return total + c_j.mean()
+    count = valid_j.sum().to(c_j.dtype).clamp_min(1.0)
+    return total + torch.where(valid_j, c_j, 0.0).sum() / count
+
+
 def query_in_frame(batch: PairBatch) -> torch.Tensor:
     """bool [B, N]: the query pixels inside frame i (the photometric term's selection)."""
     return in_frame(batch.xy_i, batch.height, batch.width)

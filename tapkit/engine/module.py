@@ -105,6 +105,7 @@ class TTOModule(L.LightningModule):
             "rigidity": Lo.weight_at(c.rigidity, step, total) if self.rigidity is not None
             else 0.0,
             "long_term": Lo.weight_at(c.long_term, step, total),
+            "layers": Lo.weight_at(c.layers, step, total),
         }
 
     def losses(
@@ -150,6 +151,12 @@ class TTOModule(L.LightningModule):
                 )
         if weights["rigidity"] and self.rigidity is not None:
             terms["rigidity"] = self.rigidity(out.x_i, out.x_j, batch.tool_i > 0.5)
+        if weights["layers"] and batch.tool_field_j is not None:
+            r = self.render_config
+            split = c.layer_split if c.layer_split is not None else (r.min_depth + r.max_depth) / 2
+            terms["layers"] = Lo.layer_loss(
+                out.x_i[..., 2], out.x_j[..., 2], batch.tool_i, out.in_range, split, c.layer_margin
+            )
         if weights["long_term"] and bool(c.match_fraction):
             terms["long_term"] = Lo.long_term_loss(
                 out.xy_j, batch.xy_j, batch.weight, Lo.match_mask(batch, out), drop
@@ -184,7 +191,7 @@ class TTOModule(L.LightningModule):
             self.log("loss/total", total.detach(), prog_bar=True, batch_size=size)
             for name, value in terms.items():
                 self.log(f"loss/{name}", value.detach(), batch_size=size)
-            for name in ("mask", "rigidity", "long_term", "distortion", "photometric"):
+            for name in ("mask", "rigidity", "long_term", "layers", "distortion", "photometric"):
                 self.log(f"weight/{name}", weights[name], batch_size=size)
             sampler = getattr(getattr(self._trainer, "datamodule", None), "sampler", None)
             if sampler is not None:

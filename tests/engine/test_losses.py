@@ -335,3 +335,27 @@ def _outputs(in_range: torch.Tensor) -> PairOutputs:
         samples_j=torch.zeros(1, n, k, 3), canonical=torch.zeros(1, n, k, 3),
         rgb=torch.zeros(1, n, 3),
     )
+
+
+class TestLayerLoss:
+    def test_value_on_a_hand_computed_case(self):
+        # split 1, margin 0.1: tools must sit at z <= 0.9, tissue at z >= 1.1
+        z_i = torch.tensor([[0.5, 1.3, 1.0, 0.7]])
+        z_j = torch.tensor([[1.2, 1.5, 0.8, 0.0]])
+        tool = torch.tensor([[1.0, 1.0, 0.0, 0.0]])
+        # frame i: tool 0.5 ok, tool 1.3 -> 0.4, tissue 1.0 -> 0.1, tissue 0.7 -> 0.4: mean 0.225
+        # frame j: tool 1.2 -> 0.3, tool 1.5 -> 0.6, tissue 0.8 -> 0.3, tissue 0.0 -> 1.1
+        value = L.layer_loss(z_i, z_j, tool, None, split=1.0, margin=0.1)
+        assert value.item() == pytest.approx(0.225 + 2.3 / 4)
+        valid = torch.tensor([[True, False, True, False]])  # frame j: 0.3 and 0.3 count
+        value = L.layer_loss(z_i, z_j, tool, valid, split=1.0, margin=0.1)
+        assert value.item() == pytest.approx(0.225 + 0.3)
+
+    def test_gradient_pushes_tools_forward_and_tissue_back(self):
+        z_i = torch.tensor([[1.3, 0.7, 0.5]], requires_grad=True)
+        z_j = torch.tensor([[1.3, 0.7, 1.5]], requires_grad=True)
+        tool = torch.tensor([[1.0, 0.0, 1.0]])
+        L.layer_loss(z_i, z_j, tool).backward()
+        # a positive gradient lowers z under descent: the tool moves forward, tissue back
+        assert z_i.grad.flatten().tolist() == pytest.approx([1 / 3, -1 / 3, 0.0])
+        assert z_j.grad.flatten().tolist() == pytest.approx([1 / 3, -1 / 3, 1 / 3])

@@ -78,19 +78,20 @@ def test_training_lowers_the_flow_loss(test_train, test_loss):
 def test_surgmotion_terms_are_computed_when_weighted(supervision, test_train, test_loss):
     loss = dataclasses.replace(
         test_loss, mask=Ramp(1.0, 0.0, 0.0), rigidity=Ramp(1.0, 0.0, 0.0),
-        long_term=Ramp(0.3, 0.0, 0.0), mask_loss="distance",
+        long_term=Ramp(0.3, 0.0, 0.0), layers=Ramp(1.0, 0.0, 0.0), mask_loss="distance",
     )
     sampler = PairSampler(supervision, fake_frames(supervision), test_train, loss)
     module = _module(test_train, loss, rigidity=True)
     batch = sampler.sample(0)
     out = forward_pairs(module.model, batch, RENDER, stratified=True)
     terms = module.losses(batch, out, module.weights(1))
-    assert {"flow", "mask", "rigidity", "long_term", "scene_flow", "depth_range"} <= set(terms)
+    assert {"flow", "mask", "rigidity", "long_term", "layers", "scene_flow",
+            "depth_range"} <= set(terms)
     assert "distortion" not in terms  # weight 0 before 40 % of the run: not computed
     for name, value in terms.items():
         assert value.dim() == 0 and torch.isfinite(value), name
     # Every SurgMotion term carries gradient to the model.
-    for name in ("mask", "long_term", "rigidity"):
+    for name in ("mask", "long_term", "rigidity", "layers"):
         module.model.zero_grad()
         terms = module.losses(batch, forward_pairs(module.model, batch, RENDER, False),
                               module.weights(1))
