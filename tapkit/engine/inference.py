@@ -131,8 +131,9 @@ def track_points(
             xy_j, z_j = R.project(x_j, height, width)  # [f, n, 2], [f, n]
 
             ray_j = R.lift(xy_j, depths.expand(f, n, k), height, width).reshape(f, n * k, 3)
-            weights_j = _weights(model, model.to_canonical(ray_j, frames), render)
-            weights_j = weights_j.reshape(f, n, k)
+            # Composite along each point's own K samples: the [f, n*K] row holds n rays.
+            canonical_j = model.to_canonical(ray_j, frames).reshape(f, n, k, 3)
+            weights_j = _weights(model, canonical_j, render)  # [f, n, K]
             in_front = depths < (z_j[..., None] - eps)
             score = (weights_j * in_front).sum(dim=-1)  # [f, n]
 

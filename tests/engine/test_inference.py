@@ -129,6 +129,23 @@ class TestOcclusion:
         assert score[1, 1] < 1e-3
         assert score[2, 1] < 1e-3
 
+    def test_each_point_has_its_own_ray(self):
+        # The occlusion ray of every query is composited along its own K samples: a hidden
+        # point scores the same wherever it sits in the batch, alone or after others (a bug
+        # once composited the n rays of a chunk as one long ray, so every point after the
+        # first saw the first one's surface in front of it and scored 0).
+        scene = SlabScene([0.0, 0.8])
+        to_px = lambda xn: (xn + 1) * 20  # noqa: E731
+        visible = [[to_px(-0.9), 10.0], [to_px(0.9), 5.0], [to_px(0.95), 15.0]]
+        hidden = [to_px(-0.3), 10.0]
+        query = torch.tensor([*visible, hidden])
+        t = torch.zeros(4, dtype=torch.long)
+        _, score = track_points(scene, query, t, 2, H, W, RENDER)
+        assert score[3, 1] > 0.99 and (score[:3, 1] < 1e-3).all()
+        for row in range(4):
+            _, alone = track_points(scene, query[row : row + 1], t[:1], 2, H, W, RENDER)
+            torch.testing.assert_close(score[row], alone[0])
+
     def test_epsilon_margin(self):
         # The reference's eps = 1.1 * range / K; RenderConfig gives 0.06875 for K = 32.
         assert occlusion_epsilon(RenderConfig()) == pytest.approx(1.1 * 2 / 32)
