@@ -2,7 +2,8 @@
 
 The canonical volume's depth order (:mod:`tapkit.engine.inference`) only predicts occlusion
 once the optimisation has pulled the instruments into a layer of their own, which a short
-CPU-sized run does not do (the scores stay at 0). The mask provider already says, per frame,
+CPU-sized run barely does (on the demo at ``preset=fast``, 0-3.5 % of point-frames score
+above the 0.99 threshold). The mask provider already says, per frame,
 where the instruments are, and that is enough for the two cases that matter:
 
 - a **tissue** point (its query pixel is not on a tool) whose prediction in frame j lies on a
