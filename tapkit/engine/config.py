@@ -57,6 +57,8 @@ class LossConfig:
     layers: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0.0))  # tools in front (masks)
     layer_split: float | None = None  # depth between tool and tissue layers (null: the middle)
     layer_margin: float = 0.1  # half the depth gap kept between the layers
+    layered_correspondence: bool = False  # each point moves with its own layer (tool points:
+    #                                       samples in front of layer_split; tissue: behind)
     match_fraction: float = 0.25  # share of each pair's points taken from matches (SM: 64/256)
     flow_validity: str = "and"  # "and": loader validity AND in range; "or": the reference bug
     mask_loss: str = "distance"  # "distance": signed-distance field; "reference": the

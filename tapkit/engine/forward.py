@@ -22,6 +22,8 @@ def forward_pairs(
     render: RenderConfig,
     stratified: bool,
     generator: torch.Generator | None = None,
+    layer: torch.Tensor | None = None,
+    layer_split: float | None = None,
 ) -> PairOutputs:
     """Map every point of the batch from frame i to frame j and render frame i's colour.
 
@@ -47,6 +49,11 @@ def forward_pairs(
         render: sample count, depth range, alpha and compositing options.
         stratified: jitter the depths (training); False gives the nominal depths.
         generator: random generator of the jitter, on the batch's device (None: global RNG).
+        layer: optional int [B, N], each point's depth layer for the correspondence (1 tool,
+            -1 tissue, 0 the whole ray; :func:`~tapkit.engine.render.restrict_to_layer`):
+            a tissue point's flow then trains the tissue layer's motion, not the tool's
+            that its ray may cross. The colour is still rendered from the whole ray.
+        layer_split: the depth between the layers (needed with ``layer``).
 
     Returns:
         :class:`PairOutputs`; ``weights`` are the depth-range-masked weights used for the
@@ -88,8 +95,13 @@ def forward_pairs(
     depth_j = samples_j[..., 2]
     in_depth = (depth_j >= render.min_depth) & (depth_j <= render.max_depth)
     weights = weights * in_depth.to(weights.dtype)
-    x_j = R.composite(weights, samples_j, renormalize=render.renormalize)
-    x_i = R.composite(weights, samples_i, renormalize=render.renormalize)
+    corr = weights
+    if layer is not None:
+        if layer_split is None:
+            raise ValueError("forward_pairs: layer needs layer_split")
+        corr = R.restrict_to_layer(weights, depths.to(weights.dtype), layer, layer_split)
+    x_j = R.composite(corr, samples_j, renormalize=render.renormalize)
+    x_i = R.composite(corr, samples_i, renormalize=render.renormalize)
     xy_j, _ = R.project(x_j, height, width)
 
     return PairOutputs(

@@ -65,6 +65,8 @@ def track_points(
     occlusion_threshold: float = OCCLUSION_THRESHOLD,
     batch_size: int = 256,
     samples_per_chunk: int = 1 << 17,
+    query_layer: torch.Tensor | None = None,
+    layer_split: float | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Track query points through every frame.
 
@@ -83,6 +85,15 @@ def track_points(
         batch_size: query points per chunk.
         samples_per_chunk: bound on the samples one network call sees (memory); the target
             frames of a chunk are split to respect it.
+        query_layer: optional int [N]: 1 lifts the query from the tool layer (its ray's
+            samples at depth <= ``layer_split``), -1 from the tissue layer (depth >=
+            ``layer_split``), 0 from the whole ray. With the tool layer prior
+            (``loss.layers``) a tissue pixel's ray can still hold tool density in front (the
+            canonical volume is shared by all frames); lifting it from there makes it move
+            with the instrument. Within its layer the point is the max-weight sample (or the
+            layer's samples composited), even where the layer's weight is small: the
+            deformation of that layer at that pixel is still the right motion.
+        layer_split: the depth between the layers (needed with ``query_layer``).
 
     Returns:
         xy float32 [N, T, 2] (the query frame maps exactly to the query itself), and
@@ -99,6 +110,12 @@ def track_points(
     xy_out = torch.empty(n_total, num_frames, 2, device=device)
     score_out = torch.empty(n_total, num_frames, device=device)
     max_loc = render.max_weight_inference
+    if query_layer is not None:
+        if layer_split is None:
+            raise ValueError("query_layer needs layer_split (the depth between the layers)")
+        query_layer = torch.as_tensor(query_layer, device=device).reshape(-1).long()
+        if query_layer.shape[0] != n_total:
+            raise ValueError(f"query_layer has {query_layer.shape[0]} entries for {n_total} queries")
 
     for start in range(0, n_total, batch_size):
         xy_q = query_xy[start : start + batch_size]
@@ -107,6 +124,10 @@ def track_points(
         samples_q = R.lift(xy_q, depths.expand(n, k), height, width)  # [n, K, 3]
         canonical = model.to_canonical(samples_q, t_q)
         weights_q = _weights(model, canonical, render)  # [n, K]
+        if query_layer is not None:
+            weights_q = R.restrict_to_layer(
+                weights_q, depths, query_layer[start : start + batch_size], layer_split
+            )
         if max_loc:
             best = weights_q.argmax(dim=-1)
             source = canonical.gather(1, best[:, None, None].expand(n, 1, 3))[:, 0]  # [n, 3]

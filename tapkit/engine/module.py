@@ -175,8 +175,10 @@ class TTOModule(L.LightningModule):
         torch.manual_seed(batch_seed(seed, rank, index, _STREAM_GLOBAL))
         generator = batch_generator(seed, rank, index, _STREAM_DEPTHS, device=pairs.xy_i.device)
 
+        layer, split = self._layers(pairs)
         out = forward_pairs(self.model, pairs, self.render_config,
-                            stratified=self.render_config.stratified, generator=generator)
+                            stratified=self.render_config.stratified, generator=generator,
+                            layer=layer, layer_split=split)
         weights = self.weights(step)
         terms = self.losses(pairs, out, weights)
         total = sum(weights[name] * value.float() for name, value in terms.items())
@@ -197,6 +199,16 @@ class TTOModule(L.LightningModule):
             if sampler is not None:
                 self.log("train/max_interval", float(sampler.interval(index)), batch_size=size)
         return total
+
+    def _layers(self, pairs: PairBatch) -> tuple[torch.Tensor | None, float | None]:
+        """(layer int [B, N], split) for ``loss.layered_correspondence``, else (None, None).
+        Points on a tool in frame i are tool points (1), the others tissue (-1)."""
+        c = self.loss_config
+        if not c.layered_correspondence or pairs.tool_field_j is None:  # no masks
+            return None, None
+        r = self.render_config
+        split = c.layer_split if c.layer_split is not None else (r.min_depth + r.max_depth) / 2
+        return torch.where(pairs.tool_i > 0.5, 1, -1), float(split)
 
     def _non_finite(self, step: int, terms: dict[str, torch.Tensor]) -> None:
         bad = [name for name, value in terms.items() if not bool(torch.isfinite(value))]

@@ -244,3 +244,32 @@ def render_weights(
         else None
     )
     return compositing_weights(density_to_alpha(sigma, deltas))
+
+
+def restrict_to_layer(
+    weights: torch.Tensor, depths: torch.Tensor, layer: torch.Tensor, split: float
+) -> torch.Tensor:
+    """Compositing weights kept only on each ray's own depth layer (tapkit's tool layers).
+
+    A ray labelled 1 (a tool point) keeps its samples at depth <= ``split``, one labelled -1
+    (tissue) those at depth >= ``split``, one labelled 0 all of them. The kept weights are
+    rescaled to the ray's total weight, so the layer carries the whole ray's share. A layer
+    whose weights are all ~0 gets a tiny uniform weight first (1e-6 per sample): its samples
+    still move with that layer's deformation, and compositing stays finite.
+
+    Args:
+        weights: float [..., K] compositing weights.
+        depths: float [..., K] (or broadcastable, e.g. [K]) sample depths.
+        layer: int [...] per ray: 1 tool, -1 tissue, 0 unrestricted.
+        split: the depth between the layers.
+
+    Returns:
+        float [..., K], the same total per ray as ``weights``.
+    """
+    depths = depths.expand_as(weights)
+    tool = (layer == 1)[..., None]
+    tissue = (layer == -1)[..., None]
+    keep = torch.where(tool, depths <= split, torch.where(tissue, depths >= split, True))
+    kept = torch.where(keep, weights + 1e-6, 0.0)
+    restricted = kept * (weights.sum(dim=-1, keepdim=True) / kept.sum(dim=-1, keepdim=True))
+    return torch.where((layer == 0)[..., None], weights, restricted)

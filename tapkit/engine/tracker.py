@@ -191,7 +191,8 @@ class TTOTracker(Tracker):
         module = self.fit(context, supervision, train, loss, render)
         model = module.model.to(context.device).eval()
         with context.timer.stage("inference"), torch.no_grad():
-            xy, score = self._infer(model, queries, supervision, render, context.device)
+            xy, score = self._infer(model, queries, supervision, render, context.device,
+                                    self._query_layers(queries, supervision, loss, render))
         occluded = score > self.config.occlusion_threshold
         occluded |= self._mask_occlusion(xy, queries, supervision)
         return Tracks(xy=xy, occluded=occluded, occlusion_score=score)
@@ -214,7 +215,28 @@ class TTOTracker(Tracker):
         return mask_occlusion(xy, queries.xy, queries.t, masks,
                               tolerance=int(self.config.mask_occlusion_px), tools=mode == "all")
 
-    def _infer(self, model, queries: Queries, supervision, render: RenderConfig, device: str):
+    def _query_layers(self, queries: Queries, supervision: Any, loss: LossConfig,
+                      render: RenderConfig) -> tuple[np.ndarray, float] | None:
+        """(layer int [N]: 1 tool, -1 tissue; split depth) for ``layered_lift``, else None."""
+        from tapkit.engine.occlusion import query_on_tool
+
+        if not self.config.layered_lift or len(queries) == 0:
+            return None
+        masks = getattr(supervision, "masks", None)
+        if masks is None:
+            raise ConfigError(
+                "tracker.layered_lift=true needs tool masks, but this run has none (mask=none)",
+                hint="choose a mask provider (mask=files, mask=color, mask=sam) or set "
+                "tracker.layered_lift=false",
+            )
+        split = loss.layer_split
+        if split is None:
+            split = (render.min_depth + render.max_depth) / 2
+        on_tool = query_on_tool(queries.xy, queries.t, masks)
+        return np.where(on_tool, 1, -1).astype(np.int64), float(split)
+
+    def _infer(self, model, queries: Queries, supervision, render: RenderConfig, device: str,
+               layers: tuple[np.ndarray, float] | None = None):
         import torch
 
         from tapkit.engine.inference import track_points
@@ -229,6 +251,8 @@ class TTOTracker(Tracker):
             int(supervision.num_frames), int(supervision.height), int(supervision.width),
             render, occlusion_threshold=self.config.occlusion_threshold,
             batch_size=int(self.config.query_batch),
+            query_layer=None if layers is None else torch.as_tensor(layers[0], device=device),
+            layer_split=None if layers is None else layers[1],
         )
         return xy.cpu().numpy(), score.cpu().numpy()
 
@@ -318,4 +342,5 @@ class TTOTracker(Tracker):
     def describe(self) -> dict[str, Any]:
         return {"name": self.config.name, "occlusion_threshold": self.config.occlusion_threshold,
                 "mask_occlusion": self.config.mask_occlusion,
-                "mask_occlusion_px": self.config.mask_occlusion_px}
+                "mask_occlusion_px": self.config.mask_occlusion_px,
+                "layered_lift": self.config.layered_lift}

@@ -209,3 +209,25 @@ def test_training_step_has_no_host_synchronisation():
     finally:
         torch.cuda.set_sync_debug_mode("default")
     assert torch.isfinite(total).item()
+
+
+class TestLayeredCorrespondence:
+    def test_points_take_their_layers_samples(self):
+        # _ShiftDepth with i == j maps every sample to itself; density 1 everywhere, so the
+        # unrestricted composite depth is the weighted mean over the whole ray, a tool
+        # point's (layer 1) lies in front of the split and a tissue point's (-1) behind it.
+        model, batch = _ShiftDepth(), make_batch(b=1, n=6)
+        batch.frames_i = torch.tensor([1])
+        batch.frames_j = torch.tensor([1])
+        render = RenderConfig(samples_per_ray=8, renormalize=True)
+        plain = forward_pairs(model, batch, render, stratified=False)
+        layer = torch.tensor([[1, 1, -1, -1, 0, 0]])
+        out = forward_pairs(model, batch, render, stratified=False, layer=layer, layer_split=1.0)
+        z = out.x_i[0, :, 2]
+        assert (z[:2] <= 1.0).all() and (z[2:4] >= 1.0).all()
+        torch.testing.assert_close(out.x_i[0, 4:], plain.x_i[0, 4:])
+        # Colour and the weights stored for the other losses are the whole ray's.
+        torch.testing.assert_close(out.rgb, plain.rgb)
+        torch.testing.assert_close(out.weights, plain.weights)
+        with pytest.raises(ValueError, match="layer_split"):
+            forward_pairs(model, batch, render, stratified=False, layer=layer)

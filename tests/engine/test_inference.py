@@ -205,3 +205,46 @@ def test_max_weight_sample_is_the_first_dense_one():
     _, sigma = scene.canonical_field(scene.to_canonical(ray, torch.tensor([0])))
     w = R.compositing_weights(1 - torch.exp(-sigma))
     assert depths[w[0].argmax()].item() == pytest.approx(1.4)
+
+
+class TestLayeredLift:
+    """``query_layer``: a tissue query whose ray crosses the near (tool) layer in front of it
+    is lifted from behind the split, so it keeps the background's motion."""
+
+    def test_tissue_query_under_the_near_layer_stays_with_the_background(self):
+        scene = SlabScene([0.0, 0.8])
+        to_px = lambda xn: (xn + 1) * 20  # noqa: E731
+        # In frame 0 the slab covers x_n in [0.3, 0.7]: a pixel at 0.5 sees the slab first.
+        query = torch.tensor([[to_px(0.5), 10.0], [to_px(0.5), 10.0], [to_px(-0.9), 10.0]])
+        t = torch.zeros(3, dtype=torch.long)
+        plain, _ = track_points(scene, query, t, 2, H, W, RENDER)
+        layer = torch.tensor([-1, 1, 1])  # tissue, tool, a "tool" query with no near surface
+        xy, score = track_points(scene, query, t, 2, H, W, RENDER, query_layer=layer,
+                                 layer_split=1.0)
+        # Unrestricted, the pixel follows the slab (-16 px); as tissue it stays where it is.
+        torch.testing.assert_close(plain[0, 1], query[0] - torch.tensor([16.0, 0.0]),
+                                   rtol=0, atol=1e-4)
+        torch.testing.assert_close(xy[0, 1], query[0], rtol=0, atol=1e-4)
+        # As a tool it moves with the slab, as before.
+        torch.testing.assert_close(xy[1, 1], plain[1, 1], rtol=0, atol=1e-4)
+        # A tool query where the near layer is empty still gets a near-layer point (the
+        # layer's first sample): it moves with the near layer's deformation, -16 px.
+        torch.testing.assert_close(xy[2, 1], query[2] - torch.tensor([16.0, 0.0]), rtol=0,
+                                   atol=1e-4)
+        # The tissue point is behind the slab in frame 1? No: the slab moved away, so it is
+        # visible there; in frame 0 the slab is in front of it (score ~1).
+        assert score[0, 0] > 0.99 and score[0, 1] < 1e-3
+
+    def test_zero_layer_is_the_plain_lift_and_bad_input(self):
+        scene = SlabScene([0.0, 0.8])
+        query = torch.tensor([[30.0, 10.0], [5.0, 3.0]])
+        t = torch.zeros(2, dtype=torch.long)
+        plain = track_points(scene, query, t, 2, H, W, RENDER)
+        same = track_points(scene, query, t, 2, H, W, RENDER, query_layer=torch.zeros(2),
+                            layer_split=1.0)
+        torch.testing.assert_close(plain, same)
+        with pytest.raises(ValueError, match="layer_split"):
+            track_points(scene, query, t, 2, H, W, RENDER, query_layer=torch.zeros(2))
+        with pytest.raises(ValueError, match="entries"):
+            track_points(scene, query, t, 2, H, W, RENDER, query_layer=torch.zeros(3),
+                         layer_split=1.0)

@@ -100,6 +100,21 @@ def test_surgmotion_terms_are_computed_when_weighted(supervision, test_train, te
         assert any(g.abs().sum() > 0 for g in grads), name
 
 
+def test_layered_correspondence_labels_points_by_the_masks(supervision, test_train, test_loss):
+    # With masks, tool points (frame i's mask > 0.5) are layer 1 and the others -1; without
+    # the switch, or without masks, there is no restriction.
+    loss = dataclasses.replace(test_loss, layered_correspondence=True, layer_split=0.8)
+    sampler = PairSampler(supervision, fake_frames(supervision), test_train, loss)
+    batch = sampler.sample(0)
+    assert batch.tool_field_j is not None and (batch.tool_i > 0.5).any()
+    layer, split = _module(test_train, loss)._layers(batch)
+    assert split == 0.8
+    assert torch.equal(layer, torch.where(batch.tool_i > 0.5, 1, -1))
+    assert _module(test_train, test_loss)._layers(batch) == (None, None)
+    no_masks = dataclasses.replace(batch, tool_field_j=None)
+    assert _module(test_train, loss)._layers(no_masks) == (None, None)
+
+
 def test_weights_follow_fractions_of_the_run(test_train):
     loss = LossConfig(mask=Ramp(1.0, 0.2, 0.2), distortion=Ramp(10.0, 0.4, 0.6))
     train = dataclasses.replace(test_train, steps=1000)

@@ -127,3 +127,24 @@ def test_unreadable_checkpoint_is_a_clear_error(make_context, tiny_scene, tmp_pa
     (run_dir / "checkpoints" / "last.ckpt").write_bytes(b"not a checkpoint")
     with pytest.raises(ConfigError, match="cannot read the checkpoint"):
         _track(make_context(run_dir), tiny_scene)
+
+
+def test_layered_lift_labels_queries_by_the_masks():
+    from tapkit.builtin.config import TTOConfig
+    from tapkit.engine.config import LossConfig, RenderConfig
+
+    masks = np.zeros((3, 8, 10), bool)
+    masks[1, 2:5, 3:6] = True
+    queries = Queries(xy=np.array([[4.0, 3.0], [4.0, 3.0], [9.0, 7.0]], np.float32),
+                      t=np.array([1, 0, 1]), group=np.zeros(3, np.int64))
+    supervision = type("S", (), {"masks": masks})()
+    render = RenderConfig(min_depth=0.0, max_depth=2.0)
+    tracker = TTOTracker(TTOConfig(layered_lift=True))
+    layer, split = tracker._query_layers(queries, supervision, LossConfig(), render)
+    assert layer.tolist() == [1, -1, -1] and split == 1.0  # the middle of the range
+    _, split = tracker._query_layers(queries, supervision, LossConfig(layer_split=0.7), render)
+    assert split == 0.7
+    assert TTOTracker(TTOConfig())._query_layers(queries, supervision, LossConfig(),
+                                                 render) is None
+    with pytest.raises(ConfigError, match="layered_lift"):
+        tracker._query_layers(queries, type("S", (), {"masks": None})(), LossConfig(), render)
