@@ -22,7 +22,7 @@ PLUGINS = sorted(p.name for p in (ROOT / "plugins").iterdir() if (p / "pyproject
 
 @nox.session
 def lint(session: nox.Session) -> None:
-    """ruff: lint and format check."""
+    """ruff check (lint rules only; the code is not format-checked)."""
     session.run(PYTHON, "-m", "ruff", "check", "tapkit", "tests", "plugins", "examples", "benchmarks")
 
 

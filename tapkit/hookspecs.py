@@ -36,7 +36,10 @@ hookimpl = pluggy.HookimplMarker(PROJECT)
 def tapkit_register_components(registry: Registry) -> None:
     """Register the plugin's components.
 
-    Called once per plugin manager, after all plugins are loaded, built-ins first.
+    Called once per plugin manager, after all plugins are loaded: plugin by plugin, built-ins
+    first, so that a plugin whose implementation raises is reported and its half-made
+    registrations dropped while the others keep theirs. Any implementation pluggy recognises
+    counts, e.g. ``@hookimpl(specname="tapkit_register_components") def register(registry)``.
 
     Args:
         registry: call ``registry.add(kind, name, config_dataclass, "dotted.Target",

@@ -188,12 +188,36 @@ def _method_name(cfg: DictConfig) -> str:
     return str(cfg.tracker.name)
 
 
+def clip_query_mode(data_cfg: DictConfig) -> str:
+    """The TAP-Vid rule the clip's annotated queries were sampled with: ``'strided'`` for a
+    TAP-Vid pkl read with ``data.query_mode=strided``, else ``'first'`` (every other reader
+    queries each track once, at its first visible frame)."""
+    if str(data_cfg.get("kind", "")) == "tapvid":
+        return str(data_cfg.get("query_mode", "first") or "first")
+    return "first"
+
+
+def scoring_protocol(cfg: DictConfig) -> str:
+    """The protocol a run scores with: ``eval.protocol``, except that queries sampled with the
+    'strided' rule are scored with it (``tapvid_strided``), as the official evaluation does;
+    the 'first' rule would skip every frame before each query."""
+    from tapkit.eval import ScoreProtocol, protocol_for_query_mode
+
+    protocol = str(cfg.eval.protocol)
+    query_mode = clip_query_mode(cfg.data)
+    if query_mode != "first" and protocol == ScoreProtocol.TAPVID_FIRST.value:
+        protocol = protocol_for_query_mode(query_mode).value
+        log.info("queries sampled %s: scoring with %s instead of %s",
+                 query_mode, protocol, cfg.eval.protocol)
+    return protocol
+
+
 def _score(clip: Clip, tracks: Tracks, cfg: DictConfig) -> dict[str, Any]:
     from tapkit.eval import score_tracks
 
     truth = clip.truth
     assert truth is not None
-    protocol = str(cfg.eval.protocol)
+    protocol = scoring_protocol(cfg)
     labelled = truth.labelled
     if protocol == "surgmotion_paper":
         # The paper's script drops ground truth written as (-1, -1) (out of view); readers
@@ -212,6 +236,8 @@ def _score(clip: Clip, tracks: Tracks, cfg: DictConfig) -> dict[str, Any]:
         oob_rule=str(cfg.eval.oob_rule) if protocol == "surgmotion_paper" else None,
         include_temporal_coherence=bool(cfg.eval.temporal_coherence),
     )
+    if protocol != str(cfg.eval.protocol):
+        scores["protocol"]["requested"] = str(cfg.eval.protocol)
     return scores
 
 

@@ -141,24 +141,36 @@ def create_host(
             host.plugins = [p for p in host.plugins if p.name != name]
             host.failures.append(PluginFailure(name, name, "hook", _describe(exc)))
 
-    # Register plugin by plugin, so a failure is attributed and isolated.
-    for name, module in loaded:
-        if not manager.is_registered(module):
+    _register_components(host, [module for _, module in loaded])
+    return host
+
+
+def _register_components(host: PluginHost, order: list[ModuleType]) -> None:
+    """Call every ``tapkit_register_components`` implementation pluggy knows, plugin by plugin
+    in loading order (built-ins first), so that a failure is attributed and isolated.
+
+    The implementations are the hook's (so ``@hookimpl(specname=...)``, ``tryfirst`` and the
+    like count), each called through pluggy with only the plugins' own implementations, and
+    attributed to the name the plugin was registered under.
+    """
+    manager = host.manager
+    hook = "tapkit_register_components"
+    implementers = {id(impl.plugin) for impl in getattr(manager.hook, hook).get_hookimpls()}
+    for module in order:
+        if not manager.is_registered(module) or id(module) not in implementers:
             continue
-        impl = getattr(module, "tapkit_register_components", None)
-        if impl is None:
-            continue
+        name = manager.get_name(module) or module.__name__
+        others = [p for p in manager.get_plugins() if p is not module]
         host.registry._current_plugin = name
         snapshot = {k: dict(v) for k, v in host.registry._specs.items()}
         try:
-            impl(registry=host.registry)
+            manager.subset_hook_caller(hook, remove_plugins=others)(registry=host.registry)
         except Exception as exc:
             host.registry._specs = snapshot  # drop whatever it half-registered
             log.warning("tapkit plugin %r failed to register its components: %s", name, exc)
             host.failures.append(PluginFailure(name, module.__name__, "register", _describe(exc)))
             host.plugins = [p for p in host.plugins if p.name != name]
     host.registry._current_plugin = "?"
-    return host
 
 
 def _describe(exc: BaseException) -> str:

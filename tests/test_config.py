@@ -82,3 +82,84 @@ def test_surgmotion_is_the_papers_composition(composer, host):
 def test_unknown_option_value_is_rejected(composer):
     with pytest.raises(Exception, match="train"):
         composer(["+method=omnimotion", "train.not_an_option=1"])
+
+
+FAKE_CONF_PLUGIN = {
+    "__init__.py": '''
+from tapkit.hookspecs import hookimpl
+
+
+@hookimpl
+def tapkit_config_searchpath():
+    return ["pkg://fake_confplugin.conf"]
+''',
+    "conf/__init__.py": "",
+    "conf/data/plugin_scene.yaml": '''# @package data
+# A data option shipped by a plugin: a tiny one-instrument demo scene.
+kind: demo
+seed: 2
+num_frames: 6
+width: 96
+height: 80
+difficulty: easy
+num_instruments: 1
+''',
+}
+
+
+@pytest.fixture
+def conf_plugin(tmp_path, monkeypatch):
+    """A plugin package on sys.path whose tapkit_config_searchpath adds a `data` option."""
+    import sys
+
+    for relative, text in FAKE_CONF_PLUGIN.items():
+        path = tmp_path / "fake_confplugin" / relative
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    yield tmp_path
+    for name in [m for m in sys.modules if m.startswith("fake_confplugin")]:
+        del sys.modules[name]
+
+
+class TestPluginSearchPath:
+    def test_plugin_yaml_option_composes(self, conf_plugin):
+        from hydra.core.global_hydra import GlobalHydra
+
+        from tapkit.plugins import create_host
+
+        host = create_host(autoload=False, extra=("fake_confplugin",))
+        assert host.searchpaths() == ["pkg://fake_confplugin.conf"]
+        register_configs(host)
+        GlobalHydra.instance().clear()
+        try:
+            with initialize_config_dir(config_dir=str(CONF), version_base="1.3"):
+                # What the command line adds for the plugins' search paths.
+                overrides = [f"hydra.searchpath=[{','.join(host.searchpaths())}]"]
+                cfg = compose("config", overrides=[*overrides, "+method=flow_chain",
+                                                   "data=plugin_scene"])
+                with pytest.raises(Exception, match="plugin_scene"):
+                    compose("config", overrides=["+method=flow_chain", "data=plugin_scene"])
+        finally:
+            GlobalHydra.instance().clear()
+        assert (cfg.data.kind, cfg.data.num_frames, cfg.data.width) == ("demo", 6, 96)
+        assert cfg.tracker.name == "flow_chain"
+
+    def test_plugin_yaml_option_runs_from_the_command_line(self, conf_plugin, tmp_path):
+        import json
+        import os
+        import subprocess
+        import sys
+
+        env = dict(os.environ, TAPKIT_DISABLE_PLUGIN_AUTOLOAD="1", TAPKIT_PLUGINS="fake_confplugin",
+                   PYTHONPATH=os.pathsep.join([str(conf_plugin), os.environ.get("PYTHONPATH", "")]))
+        run_dir = tmp_path / "run"
+        result = subprocess.run(
+            [sys.executable, "-m", "tapkit", "+method=flow_chain", "data=plugin_scene",
+             "output.overlay=false", f"hydra.run.dir={run_dir}", f"cache_dir={tmp_path / 'c'}"],
+            capture_output=True, text=True, env=env, timeout=300,
+        )
+        assert result.returncode == 0, result.stderr
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+        assert metrics["sequence"] == "synthetic_seed2_easy"
+        assert (metrics["frames"], metrics["frame_size"]) == (6, [96, 80])

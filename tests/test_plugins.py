@@ -79,6 +79,72 @@ class TestDiscovery:
         assert host.plugins[-1].source == "env"
 
 
+SPECNAME = """
+from dataclasses import dataclass
+from tapkit.components.base import ComponentConfig
+from tapkit.hookspecs import hookimpl
+
+@dataclass
+class AliasConfig(ComponentConfig):
+    name: str = "alias"
+
+@hookimpl(specname="tapkit_register_components")
+def register(registry):
+    registry.add("matcher", "alias", AliasConfig, "fake_alias.AliasConfig", "named by specname")
+"""
+
+
+class TestRegistrationThroughPluggy:
+    def test_specname_implementation_registers(self, fake_plugins):
+        fake_plugins("alias", SPECNAME)
+        host = plugins.create_host(autoload=True)
+        assert "alias" in host.registry.names("matcher")
+        assert host.registry.get("matcher", "alias").plugin == "alias"
+        assert not host.failures
+
+    def test_specname_components_are_attributed_to_the_listed_plugin(self, fake_plugins):
+        # The listing finds a plugin's components by the name each spec records.
+        fake_plugins("alias", SPECNAME)
+        host = plugins.create_host(autoload=True)
+        (info,) = [p for p in host.plugins if p.module == "fake_alias"]
+        owned = [f"{s.kind}={s.name}" for s in host.registry.specs() if s.plugin == info.name]
+        assert owned == ["matcher=alias"]
+
+    def test_implementation_may_take_no_argument(self, fake_plugins):
+        # pluggy lets an implementation accept a subset of the spec's arguments.
+        fake_plugins("noargs", """
+            from tapkit.hookspecs import hookimpl
+
+            @hookimpl
+            def tapkit_register_components():
+                pass
+        """)
+        host = plugins.create_host(autoload=True)
+        assert not host.failures and "noargs" in [p.name for p in host.plugins]
+
+    def test_failing_specname_implementation_is_isolated_and_attributed(self, fake_plugins):
+        fake_plugins("badalias", SPECNAME.replace(
+            'registry.add("matcher", "alias"', 'registry.add("flow", "half", AliasConfig, "x.Y")\n'
+            '    raise RuntimeError("kaput")\n    registry.add("matcher", "alias"'))
+        fake_plugins("good", GOOD)
+        host = plugins.create_host(autoload=True)
+        assert "half" not in host.registry.names("flow")
+        assert host.registry.get("matcher", "good").plugin == "good"
+        (failure,) = host.failures
+        assert (failure.name, failure.source) == ("badalias", "register")
+        assert "kaput" in failure.error
+
+    def test_each_plugin_is_called_once_in_loading_order(self, fake_plugins, monkeypatch):
+        calls: list[str] = []
+        monkeypatch.setattr(Registry, "add", lambda self, *a, **k: calls.append(
+            self._current_plugin))
+        fake_plugins("good", GOOD)
+        fake_plugins("alias", SPECNAME)
+        plugins.create_host(autoload=True)
+        builtin = [c for c in calls if c == "tapkit.builtin.plugin"]
+        assert calls == builtin + ["good", "alias"] and builtin
+
+
 class TestFailureIsolation:
     def test_import_error_is_reported_and_others_work(self, fake_plugins):
         fake_plugins("broken", "import not_a_module_anywhere\n")

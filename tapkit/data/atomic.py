@@ -3,7 +3,9 @@
 Each write goes to a temporary file in the destination's own folder (so that the final
 ``os.replace`` is a rename on one file system, which POSIX makes atomic), is flushed and
 fsync'ed, and only then replaces the destination. On any failure the temporary file is removed
-and the destination is left as it was (absent, or its previous content).
+and the destination is left as it was (absent, or its previous content). The destination gets
+the permissions of a newly created file (``0o666`` less the umask), not the owner-only ``0600``
+that :func:`tempfile.mkstemp` gives the temporary file.
 """
 
 from __future__ import annotations
@@ -72,6 +74,7 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
         with os.fdopen(fd, mode, encoding=encoding) as handle:
             yield handle
             handle.flush()
+            os.fchmod(handle.fileno(), _new_file_mode())
             os.fsync(handle.fileno())
         os.replace(tmp_name, path)
         tmp_name = None
@@ -82,6 +85,27 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
         if tmp_name is not None:
             with contextlib.suppress(OSError):
                 os.unlink(tmp_name)
+
+
+def _new_file_mode() -> int:
+    """``0o666`` less the process umask: what ``open(path, "w")`` would create."""
+    return 0o666 & ~_current_umask()
+
+
+def _current_umask() -> int:
+    # Linux reports the umask without changing it; elsewhere it can only be read by setting
+    # it, which is set straight back (a brief window in which another thread could create a
+    # file with the placeholder mask).
+    try:
+        with open("/proc/self/status", encoding="ascii") as status:
+            for line in status:
+                if line.startswith("Umask:"):
+                    return int(line.split()[1], 8)
+    except (OSError, ValueError, IndexError):
+        pass
+    umask = os.umask(0o077)
+    os.umask(umask)
+    return umask
 
 
 def _fsync_folder(folder: Path) -> None:

@@ -11,6 +11,13 @@ Protocols (:class:`ScoreProtocol`; the value is what metrics.json records):
     scored. Ground truth out of view -- (-1, -1), any position outside ``[0, W) x [0, H)``, or NaN
     -- counts as occluded. Predictions are taken as they are.
 
+``tapvid_strided``
+    The official TAP-Vid "strided" rule, for queries sampled with
+    :func:`~tapkit.eval.tapvid.sample_queries_strided`: every frame except the query frame is
+    scored, frames before the query included. Ground truth and predictions as in
+    ``tapvid_first``. A run whose clip was sampled strided (``data.query_mode=strided``) is
+    scored with it.
+
 ``surgmotion_paper``
     What SurgMotion's ``evaluation.py`` does: every frame except the query frame is scored (the
     "strided" rule, with ``np.round(t)``, whatever the query sampling was); ground-truth entries
@@ -45,6 +52,7 @@ __all__ = [
     "OutOfBoundsRule",
     "ScoreProtocol",
     "ScoringEntries",
+    "protocol_for_query_mode",
     "query_frame_index",
     "scale_to_scored_frame",
     "score_tracks",
@@ -65,8 +73,31 @@ class ScoreProtocol(str, enum.Enum):
     TAPVID_FIRST = "tapvid_first"
     """Official TAP-Vid 'first': frames after the query; out-of-view ground truth is occluded."""
 
+    TAPVID_STRIDED = "tapvid_strided"
+    """Official TAP-Vid 'strided': all frames but the query; out-of-view ground truth occluded."""
+
     SURGMOTION_PAPER = "surgmotion_paper"
     """SurgMotion's script: all frames but the query; drops (-,-) GT; ORs an OOB test."""
+
+
+#: The official rule each TAP-Vid protocol applies (the ``query_mode`` of the official metric).
+_TAPVID_QUERY_MODES = {
+    ScoreProtocol.TAPVID_FIRST: "first",
+    ScoreProtocol.TAPVID_STRIDED: "strided",
+}
+
+
+def protocol_for_query_mode(query_mode: str) -> ScoreProtocol:
+    """The official TAP-Vid protocol that scores queries sampled with ``query_mode``.
+
+    Example:
+        >>> protocol_for_query_mode('strided').value
+        'tapvid_strided'
+    """
+    for protocol, mode in _TAPVID_QUERY_MODES.items():
+        if mode == query_mode:
+            return protocol
+    raise ValueError(f"unknown query_mode {query_mode!r}; expected 'first' or 'strided'")
 
 
 class OutOfBoundsRule(str, enum.Enum):
@@ -84,6 +115,10 @@ _DESCRIPTIONS = {
     ScoreProtocol.TAPVID_FIRST: (
         "TAP-Vid 'first': frames after the query frame; ground truth out of view counts as "
         "occluded; coordinates rescaled to 256x256"
+    ),
+    ScoreProtocol.TAPVID_STRIDED: (
+        "TAP-Vid 'strided': every frame except the query frame; ground truth out of view counts "
+        "as occluded; coordinates rescaled to 256x256"
     ),
     ScoreProtocol.SURGMOTION_PAPER: (
         "SurgMotion evaluation.py: every frame except the query frame; ground truth with x<0 and "
@@ -240,17 +275,19 @@ def scoring_entries(
     pred_scored = scale_to_scored_frame(pred_xy, (width, height))
     gt_scored = scale_to_scored_frame(gt_xy, (width, height))
 
-    if protocol is ScoreProtocol.TAPVID_FIRST:
+    if protocol in _TAPVID_QUERY_MODES:
         if oob_rule is not None:
             raise ValueError(
                 "oob_rule applies to the 'surgmotion_paper' protocol only; "
-                "'tapvid_first' takes predicted occlusion as it is"
+                f"{protocol.value!r} takes predicted occlusion as it is"
             )
         # Tested in input pixels, so that rounding in the rescale cannot move a point in or out.
         gx, gy = gt_xy[..., 0], gt_xy[..., 1]
         in_view = (gx >= 0) & (gx < width) & (gy >= 0) & (gy < height)  # NaN: not in view
         gt_occluded = gt_occluded | ~in_view
-        evaluated = evaluation_points_for_queries(query_points, num_frames, "first")
+        evaluated = evaluation_points_for_queries(
+            query_points, num_frames, _TAPVID_QUERY_MODES[protocol]
+        )
     else:
         rule = _parse_oob_rule(oob_rule)
         px, py = pred_scored[..., 0], pred_scored[..., 1]
@@ -312,11 +349,14 @@ def score_tracks(
         [0, 1] (``nan`` where a denominator is zero, e.g. no visible ground truth), or ``None``
         when the group has no point. ``counts[group]`` has ``points``, ``evaluated`` and
         ``gt_visible`` (entries). ``protocol`` is a JSON-ready description of the rules used.
+        With ``include_temporal_coherence``, also ``'temporal_coherence'``: group -> the error
+        in pixels of the 256x256 frame (not a fraction, so not among a group's metrics;
+        ``nan`` without a visible triplet, ``None`` for a group without points).
 
     Raises:
         ValueError: on shapes that do not match, a query frame outside the video, a
             non-positive frame size, an unknown protocol or out-of-bounds rule, a group value other than -1, 0 and 1, or an ``oob_rule``
-            given with ``tapvid_first``.
+            given with a TAP-Vid protocol.
 
     Example:
         A tool point tracked perfectly, queried at frame 0 of 3:
@@ -356,13 +396,22 @@ def score_tracks(
             "evaluated": int(entries.evaluated[rows].sum()),
             "gt_visible": int((entries.evaluated & ~entries.gt_occluded)[rows].sum()),
         }
-        result[name] = _score_rows(entries, rows, include_temporal_coherence)
+        result[name] = _score_rows(entries, rows)
     result["counts"] = counts
+    if include_temporal_coherence:
+        # Every labelled frame counts, the query frame included.
+        unusable = entries.gt_occluded | ~entries.labelled
+        result["temporal_coherence"] = {
+            name: temporal_coherence(entries.pred_xy[rows], entries.gt_xy[rows], unusable[rows])
+            if rows.any()
+            else None
+            for name, rows in selections.items()
+        }
     result["protocol"] = _describe(protocol, entries, frame_size, labelled, oob_rule)
     return result
 
 
-def _score_rows(entries: ScoringEntries, rows: np.ndarray, with_tc: bool) -> dict | None:
+def _score_rows(entries: ScoringEntries, rows: np.ndarray) -> dict | None:
     if not rows.any():
         return None
     with np.errstate(invalid="ignore", divide="ignore"):  # documented nan for empty counts
@@ -373,14 +422,7 @@ def _score_rows(entries: ScoringEntries, rows: np.ndarray, with_tc: bool) -> dic
             entries.pred_xy[rows][None],
             entries.evaluated[rows][None],
         )
-    scores = {name: float(metrics[name][0]) for name in METRIC_NAMES}
-    if with_tc:
-        # Temporal coherence uses every labelled frame, the query frame included.
-        unusable = entries.gt_occluded[rows] | ~entries.labelled[rows]
-        scores["temporal_coherence"] = temporal_coherence(
-            entries.pred_xy[rows], entries.gt_xy[rows], unusable
-        )
-    return scores
+    return {name: float(metrics[name][0]) for name in METRIC_NAMES}
 
 
 def _describe(
@@ -395,7 +437,7 @@ def _describe(
     return {
         "name": protocol.value,
         "description": _DESCRIPTIONS[protocol],
-        "query_mode": "strided" if paper else "first",
+        "query_mode": "strided" if paper else _TAPVID_QUERY_MODES[protocol],
         "query_frame": "round(t)",
         "scored_frame_size": [SCORED_FRAME_SIZE, SCORED_FRAME_SIZE],
         "input_frame_size": [width, height],

@@ -4,7 +4,8 @@ A scene is pink-red deforming tissue (multi-octave texture, branching vessels, m
 highlights that slide with the light, endoscope vignetting, optional haze and sensor noise)
 under a drifting camera, with one or two articulated graspers (shaft, wrist, two jaws) that
 pivot about trocars outside the view, enter and leave through the border, occlude the tissue
-and each other, and have fast motion-blurred phases. Every point's motion is analytic, so the
+and each other (``instrument_crossing``, on in 'hard', makes the front one swing over the
+other once), and have fast motion-blurred phases. Every point's motion is analytic, so the
 tracks, occlusion, tool masks and the flow between any two frames are exact.
 
 >>> from tapkit.synthetic import SceneConfig, generate_scene

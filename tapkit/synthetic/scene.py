@@ -35,6 +35,7 @@ import cv2
 import numpy as np
 
 from tapkit.synthetic.instrument import (
+    InstrumentPose,
     InstrumentShape,
     InstrumentTrajectory,
     Wave,
@@ -95,6 +96,9 @@ class SceneConfig:
     smoke: float = 0.0  # peak opacity of cautery haze (0 = none)
     noise: float = 2.0  # std of additive Gaussian sensor noise, grey levels
     vignetting: float = 0.45  # darkening at the frame corners (0 none, 1 black)
+    # Two instruments: the front one swings across the other once (its shaft passes over the
+    # other's wrist at mid-scene), so instruments occlude each other; off, they rarely touch.
+    instrument_crossing: bool = False
 
     def __post_init__(self) -> None:
         if self.num_instruments not in (1, 2):
@@ -139,6 +143,7 @@ DIFFICULTY_LEVELS: dict[str, dict] = {
         fast_speed=36.0,
         smoke=0.35,
         noise=4.0,
+        instrument_crossing=True,
     ),
 }
 
@@ -462,6 +467,74 @@ def _make_instruments(
     return out
 
 
+def _crossing_frame(positions: np.ndarray, width: int, height: int, margin: float) -> int:
+    """The frame, nearest the middle of the scene, at which ``positions`` [T, 2] lie inside
+    the frame by ``margin``; without such a frame, the one nearest the frame centre."""
+    t_len = len(positions)
+    x, y = positions[:, 0], positions[:, 1]
+    inside = (x >= margin) & (x <= width - 1 - margin) & (y >= margin) & (y <= height - 1 - margin)
+    if inside.any():
+        frames = np.flatnonzero(inside)
+        return int(frames[np.argmin(np.abs(frames - 0.5 * (t_len - 1)))])
+    centre = np.array([(width - 1) / 2, (height - 1) / 2])
+    return int(np.argmin(np.linalg.norm(positions - centre, axis=1)))
+
+
+def _force_crossing(
+    cfg: SceneConfig,
+    tools: list[InstrumentTrajectory],
+    depth_order: list[int],
+    shape: InstrumentShape,
+) -> list[InstrumentTrajectory]:
+    """Make the front instrument swing across the back one once (``instrument_crossing``).
+
+    At a frame where the back instrument's wrist is well inside the view, the front
+    instrument's shaft axis is made to pass through that wrist point, its joint two shaft
+    radii beyond it: one out-and-back pulse of insertion and pivot (the mechanism of the fast
+    phases), peaking exactly at that frame. The front instrument is drawn over the back one
+    (``depth_order``), so the id maps, masks and the occlusion of the back instrument's points
+    follow from rendering. Uses no random numbers: the other knobs draw what they drew before.
+    """
+    front, back = depth_order[-1], depth_order[0]
+    t_len = cfg.num_frames
+    wrist_local = np.array([0.55 * shape.wrist_length, 0.4 * shape.wrist_half])
+    back_pose = tools[back].pose(np.arange(t_len, dtype=np.float64))
+    wrist = np.empty((t_len, 2))
+    for t in range(t_len):
+        pose_t = InstrumentPose(
+            joint=back_pose.joint[t],
+            angle=back_pose.angle[t],
+            scale=back_pose.scale[t],
+            wrist=back_pose.wrist[t],
+            jaw=back_pose.jaw[t],
+        )
+        a, b = part_transforms(pose_t, shape)
+        wrist[t] = a[1] @ wrist_local + b[1]
+    t_cross = _crossing_frame(wrist, cfg.width, cfg.height, 2.0 * shape.half_width)
+
+    tool = tools[front]
+    pose = tool.pose(float(t_cross))
+    to_wrist = wrist[t_cross] - tool.entry
+    angle = float(np.arctan2(to_wrist[1], to_wrist[0]))
+    # The joint sits at entry + (border + depth) * direction: compare the distances along it.
+    reach_now = float(np.dot(pose.joint - tool.entry, [np.cos(pose.angle), np.sin(pose.angle)]))
+    reach_needed = float(np.linalg.norm(to_wrist)) + 2.0 * shape.half_width * float(pose.scale)
+    d_depth = reach_needed - reach_now
+    d_angle = float((angle - float(pose.angle) + np.pi) % (2 * np.pi) - np.pi)
+    # Peak speed of a sin^2 pulse of amplitude A over `dur` frames is pi A / dur.
+    lever = tool.border + tool.depth_mid + shape.reach
+    travel = abs(d_depth) + abs(d_angle) * lever
+    dur = float(np.clip(np.pi * travel / (cfg.fast_speed * cfg.px), 3.0, max(3.0, 0.5 * t_len)))
+    crossing = (t_cross - 0.5 * dur, dur, d_depth, d_angle)
+    tools = list(tools)
+    tools[front] = dataclasses.replace(
+        tool,
+        fast=(*tool.fast, crossing),
+        extra={**tool.extra, "crossing": {"frame": t_cross, "over": back + 1}},
+    )
+    return tools
+
+
 def _instrument_point_templates(shape: InstrumentShape) -> list[list[tuple[int, float, float]]]:
     """Five slots of points rigidly attached to the parts: (part, x, y) in part-local px.
 
@@ -619,6 +692,8 @@ def generate_scene(cfg: SceneConfig | None = None) -> SyntheticScene:
     shape = InstrumentShape.for_frame(w, h)
     tools = _make_instruments(cfg, rng_tools, shape)
     depth_order = [int(k) for k in rng_tools.permutation(len(tools))]  # back to front
+    if cfg.instrument_crossing and len(tools) == 2:
+        tools = _force_crossing(cfg, tools, depth_order, shape)
     k_tools = len(tools)
     part_a = np.empty((k_tools, t_len, 4, 2, 2))
     part_b = np.empty((k_tools, t_len, 4, 2))

@@ -35,13 +35,22 @@ __all__ = ["GENERATOR_VERSION", "config_hash", "ensure_demo", "write_surgicalmot
 GENERATOR_VERSION = "2"  # bump when the same config renders differently
 MANIFEST = "synthetic.json"
 JPEG_QUALITY = 95
+#: Knobs added since the generator version was last bumped, each with a test of whether it
+#: leaves the scene as the generator rendered it before the knob existed. Such a knob is left
+#: out of the hash, so the scenes that do not use it keep their cache key; a config that uses it
+#: is a new config with a new key, so adding a knob needs no version bump.
+_NEUTRAL_KNOBS = {
+    "instrument_crossing": lambda c: not c["instrument_crossing"] or c["num_instruments"] < 2,
+}
 
 
 def config_hash(cfg: SceneConfig) -> str:
     """Stable hash of a config and the generator version (hex, 16 characters)."""
-    payload = json.dumps(
-        {"config": dataclasses.asdict(cfg), "version": GENERATOR_VERSION}, sort_keys=True
-    )
+    config = dataclasses.asdict(cfg)
+    for knob, renders_as_before in _NEUTRAL_KNOBS.items():
+        if renders_as_before(config):
+            del config[knob]
+    payload = json.dumps({"config": config, "version": GENERATOR_VERSION}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
 
 

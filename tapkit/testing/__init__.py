@@ -9,8 +9,10 @@ Subclass the suite of your component's kind in a test module and implement
         def make_component(self):
             return MyMatcher(MyMatcherConfig())
 
-The suites check the contract of :mod:`tapkit.components` (types, shapes, dtypes, devices,
-determinism, empty inputs), not accuracy: accuracy tests belong to each component.
+The suites (``FlowContract``, ``MatcherContract``, ``MaskContract``, ``DeformationContract``,
+``RigidityContract``, ``TrackerContract``) check the contract of :mod:`tapkit.components`
+(types, shapes, dtypes, devices, determinism, empty inputs), not accuracy: accuracy tests belong
+to each component.
 """
 
 from tapkit.testing.contracts import (
@@ -19,8 +21,9 @@ from tapkit.testing.contracts import (
     MaskContract,
     MatcherContract,
     RigidityContract,
+    TrackerContract,
 )
-from tapkit.testing.images import textured_pair
+from tapkit.testing.images import textured_pair, translating_clip
 
 __all__ = [
     "DeformationContract",
@@ -28,5 +31,7 @@ __all__ = [
     "MaskContract",
     "MatcherContract",
     "RigidityContract",
+    "TrackerContract",
     "textured_pair",
+    "translating_clip",
 ]

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from tapkit.testing.images import textured_pair
-from tapkit.types import Clip, Matches
+from tapkit.testing.images import textured_pair, translating_clip
+from tapkit.types import Clip, Matches, Queries, Tracks
 
 
 class _Contract:
@@ -206,3 +207,111 @@ class RigidityContract(_Contract):
         x_j.requires_grad_(True)
         prior(x_i, x_j, tool).backward()
         assert x_j.grad is not None and x_j.grad.abs().sum() > 0
+
+
+class TrackerContract(_Contract):
+    """Contract of kind ``tracker``: ``track(context, queries) -> Tracks`` (tapkit/types.py).
+
+    On a short clip of a texture sliding :attr:`shift` px per frame: the tracks are float32
+    ``[N, T, 2]`` with bool ``occluded`` and float32 ``occlusion_score`` ``[N, T]``; at its
+    query frame each track is its query point; queries anywhere in the frame, its border
+    included, are tracked; positions may leave the frame, and where a point is out of view it
+    is marked occluded.
+
+    ``make_component`` returns the tracker. It runs in the :class:`~tapkit.run.RunContext` of
+    :meth:`make_context`: the clip, the built-in components whose config nodes
+    :attr:`components` names (plus the plugin modules in :attr:`plugins`), on the CPU.
+    Override :meth:`make_context` for a tracker that needs a fuller configuration.
+    """
+
+    num_frames = 6
+    height = 48
+    width = 64
+    shift = (3.0, 0.0)  # px per frame, (dx, dy)
+    #: Config nodes of the components the tracker may build with ``context.build(kind)``.
+    components: dict[str, dict[str, Any]] = {
+        "flow": {"name": "dis"},
+        "matcher": {"name": "none"},
+        "mask": {"name": "none"},
+    }
+    #: Extra plugin modules whose components :attr:`components` names.
+    plugins: tuple[str, ...] = ()
+    #: Largest distance (px) allowed between a track and its query point at the query frame.
+    query_tolerance = 1e-3
+
+    def make_clip(self) -> Clip:
+        frames, _ = translating_clip(self.num_frames, self.height, self.width, self.shift)
+        return Clip(name="contract", frames=frames)
+
+    def make_context(self, clip: Clip, folder: Path) -> Any:
+        """The run the tracker sees; ``folder`` is a fresh temporary folder."""
+        from omegaconf import OmegaConf
+
+        from tapkit.plugins import create_host
+        from tapkit.run import RunContext
+
+        cfg = OmegaConf.create({**self.components, "progress": False})
+        registry = create_host(autoload=False, extra=self.plugins).registry
+        return RunContext(cfg=cfg, clip=clip, registry=registry, run_dir=folder / "run",
+                          cache_dir=folder / "cache", device="cpu")
+
+    def _track(self, folder: Path, queries: Queries) -> Tracks:
+        clip = self.make_clip()
+        tracks = self.make_component().track(self.make_context(clip, folder), queries)
+        assert isinstance(tracks, Tracks)
+        return tracks
+
+    def _queries(self) -> Queries:
+        last = self.num_frames - 1
+        return Queries(
+            t=[0, last // 2, last, 0],
+            xy=[[20.0, 20.0], [32.5, 24.0], [30.0, 12.25], [40.0, 30.0]],
+        )
+
+    def test_shapes_and_dtypes(self, tmp_path) -> None:
+        queries = self._queries()
+        tracks = self._track(tmp_path, queries)
+        n, t = len(queries), self.num_frames
+        assert tracks.xy.shape == (n, t, 2) and tracks.xy.dtype == np.float32
+        assert tracks.occluded.shape == (n, t) and tracks.occluded.dtype == bool
+        assert tracks.occlusion_score.shape == (n, t)
+        assert tracks.occlusion_score.dtype == np.float32
+        assert np.isfinite(tracks.xy).all() and np.isfinite(tracks.occlusion_score).all()
+
+    def test_query_frame_returns_the_query_point(self, tmp_path) -> None:
+        queries = self._queries()
+        tracks = self._track(tmp_path, queries)
+        at_query = tracks.xy[np.arange(len(queries)), queries.t]
+        assert np.abs(at_query - queries.xy).max() <= self.query_tolerance
+
+    def test_queries_on_the_frame_border(self, tmp_path) -> None:
+        # The frame spans [-0.5, W - 0.5] x [-0.5, H - 0.5] (docs/formats.md, Coordinates).
+        right, bottom = self.width - 0.5, self.height - 0.5
+        queries = Queries(
+            t=[0, 0, self.num_frames - 1, self.num_frames - 1],
+            xy=[[-0.5, -0.5], [right, bottom], [right, -0.5], [-0.5, bottom]],
+        )
+        tracks = self._track(tmp_path, queries)
+        assert tracks.xy.shape == (4, self.num_frames, 2)
+        at_query = tracks.xy[np.arange(4), queries.t]
+        assert np.abs(at_query - queries.xy).max() <= self.query_tolerance
+
+    def test_points_out_of_view_are_occluded(self, tmp_path) -> None:
+        """Tracks may leave the frame (positions are kept); out of view means occluded."""
+        dx = self.shift[0]
+        last = self.num_frames - 1
+        # One point carried out through the right border, one (tracked back in time) through
+        # the left border; a third stays well inside.
+        queries = Queries(t=[0, last, 0], xy=[[self.width - 4.0, 24.0], [3.0, 20.0], [16.0, 24.0]])
+        tracks = self._track(tmp_path, queries)
+        frames = np.arange(self.num_frames)
+        true_x = queries.xy[:, :1] + (frames[None] - queries.t[:, None]) * dx
+        margin = abs(dx)  # clearly out of view, whatever the tracker's sub-pixel error
+        out_of_view = (true_x < -0.5 - margin) | (true_x > self.width - 0.5 + margin)
+        assert out_of_view.any()
+        assert tracks.occluded[out_of_view].all()
+        assert np.isfinite(tracks.xy).all()
+
+    def test_describe(self) -> None:
+        info = self.make_component().describe()
+        assert isinstance(info, dict) and info.get("name")

@@ -130,3 +130,42 @@ class TestAtomicWrites:
         atomic_write_bytes(target, b"one")
         atomic_write_bytes(target, b"two")
         assert target.read_bytes() == b"two" and os.listdir(target.parent) == ["x.bin"]
+
+
+class TestPermissions:
+    """Outputs get the mode of any new file (0o666 less the umask), not mkstemp's 0600."""
+
+    @pytest.fixture
+    def umask(self):
+        def set_umask(mask: int) -> None:
+            os.umask(mask)
+
+        previous = os.umask(0o022)
+        yield set_umask
+        os.umask(previous)
+
+    @pytest.mark.parametrize("mask", [0o022, 0o027, 0o002])
+    def test_run_outputs_follow_the_umask(self, tmp_path, umask, mask):
+        umask(mask)
+        tracks, queries = _tracks_and_queries()
+        write_tracks(tmp_path / "tracks.npz", tracks, queries)
+        write_json(tmp_path / "metrics.json", {"x": 1})
+        atomic_write_bytes(tmp_path / "x.bin", b"data")
+        reference = tmp_path / "plain.txt"
+        reference.write_text("made by open()")
+        for name in ("tracks.npz", "metrics.json", "x.bin"):
+            mode = (tmp_path / name).stat().st_mode & 0o777
+            assert mode == 0o666 & ~mask == reference.stat().st_mode & 0o777, (name, oct(mode))
+
+    def test_replacing_a_file_also_gets_the_normal_mode(self, tmp_path, umask):
+        umask(0o022)
+        target = tmp_path / "metrics.json"
+        target.write_text("{}")
+        target.chmod(0o600)
+        write_json(target, {"x": 1})
+        assert target.stat().st_mode & 0o777 == 0o644
+
+    def test_the_umask_is_read_without_being_changed(self, umask):
+        umask(0o027)
+        assert atomic._current_umask() == 0o027
+        assert os.umask(0o027) == 0o027

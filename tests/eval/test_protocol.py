@@ -13,6 +13,7 @@ from tapkit.eval import protocol as protocol_module
 from tapkit.eval.protocol import (
     OutOfBoundsRule,
     ScoreProtocol,
+    protocol_for_query_mode,
     query_frame_index,
     scale_to_scored_frame,
     score_tracks,
@@ -111,6 +112,43 @@ class TestTapvidFirst:
             score_tracks(
                 static_track(2), occ, static_track(2), occ, query_at(0), (8, 8), oob_rule="fixed"
             )
+
+
+class TestTapvidStrided:
+    def test_scores_every_frame_but_the_query_including_frames_before(self):
+        gt = static_track(4)
+        pred = gt.copy()
+        pred[0, 0] += 100.0  # frame 0, before the query at 2
+        occ = no_occlusion(1, 4)
+        s = score_tracks(pred, occ, gt, occ, query_at(2), (256, 256), protocol="tapvid_strided")
+        assert s["counts"]["all"]["evaluated"] == 3
+        assert s["all"]["pts_within_16"] == pytest.approx(2 / 3)
+        assert s["protocol"]["name"] == "tapvid_strided"
+        assert s["protocol"]["query_mode"] == "strided"
+        assert s["protocol"]["gt_out_of_view"] == "occluded"
+        first = score_tracks(pred, occ, gt, occ, query_at(2), (256, 256))
+        assert first["counts"]["all"]["evaluated"] == 1 and first["all"]["pts_within_16"] == 1
+
+    def test_ground_truth_out_of_view_is_occluded_as_in_first(self):
+        gt = static_track(3)
+        gt[0, 0] = (-1.0, -1.0)  # out of view before the query
+        occ = no_occlusion(1, 3)
+        entries = scoring_entries(gt, occ, gt, occ, query_at(1), (64, 64),
+                                  protocol="tapvid_strided")
+        assert entries.gt_occluded[0].tolist() == [True, False, False]
+        assert entries.evaluated[0].tolist() == [True, False, True]
+
+    def test_rejects_an_oob_rule(self):
+        occ = no_occlusion(1, 2)
+        with pytest.raises(ValueError, match="oob_rule"):
+            score_tracks(static_track(2), occ, static_track(2), occ, query_at(0), (8, 8),
+                         protocol="tapvid_strided", oob_rule="fixed")
+
+    def test_protocol_for_query_mode(self):
+        assert protocol_for_query_mode("first") is ScoreProtocol.TAPVID_FIRST
+        assert protocol_for_query_mode("strided") is ScoreProtocol.TAPVID_STRIDED
+        with pytest.raises(ValueError, match="query_mode"):
+            protocol_for_query_mode("random")
 
 
 class TestSurgmotionPaper:
@@ -299,7 +337,9 @@ class TestGroups:
 
 class TestInterface:
     def test_protocol_values_and_parsing(self):
-        assert [p.value for p in ScoreProtocol] == ["tapvid_first", "surgmotion_paper"]
+        assert [p.value for p in ScoreProtocol] == [
+            "tapvid_first", "tapvid_strided", "surgmotion_paper"
+        ]
         assert [r.value for r in OutOfBoundsRule] == ["fixed", "reference"]
         occ = no_occlusion(1, 2)
         args = (static_track(2), occ, static_track(2), occ, query_at(0), (8, 8))
@@ -388,7 +428,8 @@ class TestTemporalCoherence:
         s = score_tracks(
             pred, occ, gt, occ, query_at(3), (128, 128), include_temporal_coherence=True
         )
-        assert s["all"]["temporal_coherence"] == 1.5  # the query frame counts for TC
+        assert s["temporal_coherence"] == {"tools": None, "tissue": None, "all": 1.5}
+        assert "temporal_coherence" not in s["all"]  # a pixel error, not a metric fraction
         assert np.isnan(s["all"]["average_jaccard"])  # nothing after the query to score
         s = score_tracks(
             pred,
@@ -400,11 +441,20 @@ class TestTemporalCoherence:
             labelled=np.array([1, 1, 1, 0], bool),
             include_temporal_coherence=True,
         )
-        assert s["all"]["temporal_coherence"] == 1.0
-        assert (
-            "temporal_coherence"
-            not in score_tracks(pred, occ, gt, occ, query_at(0), (128, 128))["all"]
-        )
+        assert s["temporal_coherence"]["all"] == 1.0
+        assert "temporal_coherence" not in score_tracks(pred, occ, gt, occ, query_at(0), (128, 128))
+
+    def test_per_group_and_out_of_the_metric_groups(self):
+        gt = np.stack([np.arange(4.0), np.zeros(4)], axis=-1)[None].repeat(2, axis=0)
+        pred = gt.copy()
+        pred[0, 2, 0] += 0.5  # the tool point: TC 1.5 in the 256 frame; tissue tracked exactly
+        occ = no_occlusion(2, 4)
+        s = score_tracks(pred, occ, gt, occ, query_at(0, 2), (128, 128),
+                         group=np.array([1, 0]), include_temporal_coherence=True)
+        assert s["temporal_coherence"] == {"tools": 1.5, "tissue": 0.0, "all": 0.75}
+        for group in ("tools", "tissue", "all"):
+            assert set(s[group]) == set(METRIC_NAMES)
+            assert all(0.0 <= v <= 1.0 for v in s[group].values())
 
 
 class TestHorsejumpHighBaseline:

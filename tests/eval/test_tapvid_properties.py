@@ -168,7 +168,9 @@ def test_protocols_reduce_to_the_official_modes_on_clean_data(data, width):
     pred = np.clip(pred.astype(np.float64), 0, 19)
     gt256 = scale_to_scored_frame(gt, (width, height))[None]
     pred256 = scale_to_scored_frame(pred, (width, height))[None]
-    for protocol, mode in (("tapvid_first", "first"), ("surgmotion_paper", "strided")):
+    for protocol, mode in (
+        ("tapvid_first", "first"), ("tapvid_strided", "strided"), ("surgmotion_paper", "strided")
+    ):
         got = score_tracks(pred, pred_occ, gt, gt_occ, query, (width, height), protocol=protocol)
         with np.errstate(invalid="ignore", divide="ignore"):
             official = compute_tapvid_metrics(

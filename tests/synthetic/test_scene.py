@@ -42,6 +42,23 @@ def scenes() -> list[SyntheticScene]:
     return [generate_scene(SceneConfig(seed=seed, **SMALL)) for seed in (1, 2, 3)]
 
 
+@pytest.fixture(scope="module")
+def hard_scenes() -> list[SyntheticScene]:
+    return [generate_scene(difficulty_preset("hard", seed=seed, **SMALL)) for seed in (0, 1, 2)]
+
+
+def hidden_by_the_other_instrument(s: SyntheticScene) -> list[tuple[int, int]]:
+    """(point, frame) of tool points in view whose pixel shows the other instrument."""
+    hits = []
+    for n in np.flatnonzero(s.group == 1):
+        ix = nearest(s.points_xy[n])
+        for t in np.flatnonzero(s.in_view[n]):
+            seen = s.instrument_ids[t, ix[t, 1], ix[t, 0]]
+            if seen not in (0, s.point_instrument[n]):
+                hits.append((int(n), int(t)))
+    return hits
+
+
 class TestConfig:
     def test_presets_set_knobs_and_name(self):
         easy, hard = difficulty_preset("easy", seed=4), difficulty_preset("hard", seed=4)
@@ -230,20 +247,25 @@ class TestGroundTruth:
             covered = s.tool_masks[np.arange(s.num_frames)[None], cy, cx]
             np.testing.assert_array_equal(s.occluded[tissue], ~inside | covered)
 
-    def test_visible_tool_points_on_their_instrument(self, scenes):
+    @pytest.mark.parametrize("fixture", ["scenes", "hard_scenes"])
+    def test_visible_tool_points_on_their_instrument(self, fixture, request):
+        """A tool point is visible exactly where its own instrument shows at its pixel; on its
+        own part then. In 'hard' scenes the instruments cross, so some points in view are
+        hidden by the other instrument (medium scenes may or may not have such frames)."""
         hidden_by_other = 0
-        for s in scenes:
+        for s in request.getfixturevalue(fixture):
             for n in np.flatnonzero(s.group == 1):
                 ix = nearest(s.points_xy[n])
-                for t in range(s.num_frames):
+                for t in np.flatnonzero(s.in_view[n]):
+                    seen = s.instrument_ids[t, ix[t, 1], ix[t, 0]]
+                    assert s.occluded[n, t] == (seen != s.point_instrument[n])
                     if s.occluded[n, t]:
-                        if s.in_view[n, t]:
-                            hidden_by_other += 1
+                        hidden_by_other += int(seen != 0)
                         continue
                     assert s.tool_masks[t, ix[t, 1], ix[t, 0]]
-                    assert s.instrument_ids[t, ix[t, 1], ix[t, 0]] == s.point_instrument[n]
                     assert s.part_ids[t, ix[t, 1], ix[t, 0]] == s.point_part[n]
-        assert hidden_by_other >= 0  # instruments may or may not cross in short scenes
+        if fixture == "hard_scenes":
+            assert hidden_by_other > 0
 
     def test_out_of_view_is_occluded(self, scenes):
         for s in scenes:
@@ -279,6 +301,46 @@ class TestKnobs:
             target = nearest(np.stack(np.meshgrid(np.arange(w), np.arange(h)), -1) + flow)
             inside = (target >= 0).all(-1) & (target[..., 0] < w) & (target[..., 1] < h)
             assert (~valid & inside & (s.part_ids[0] == 0)).any()
+
+    def test_crossing_instruments_occlude_each_other(self, hard_scenes):
+        """'hard' forces one crossing: the front instrument hides points of the back one, and
+        the ground truth marks them occluded (still in view); masks cover them."""
+        for s in hard_scenes:
+            assert s.config.instrument_crossing
+            (front,) = [k for k, tool in enumerate(s.instruments, 1) if "crossing" in tool.extra]
+            crossing = s.instruments[front - 1].extra["crossing"]
+            hits = hidden_by_the_other_instrument(s)
+            assert hits, s.name
+            for n, t in hits:
+                assert s.occluded[n, t] and s.in_view[n, t]
+                ix = nearest(s.points_xy[n, t])
+                assert s.tool_masks[t, ix[1], ix[0]]
+            # At the crossing frame, the back instrument's points under the front one.
+            assert any(
+                t == crossing["frame"] and s.point_instrument[n] == crossing["over"]
+                for n, t in hits
+            )
+
+    def test_crossing_is_hard_only_and_changes_only_the_front_instrument(self):
+        assert not difficulty_preset("easy").instrument_crossing
+        assert not difficulty_preset("medium").instrument_crossing
+        hard = difficulty_preset("hard", seed=1, **SMALL)
+        crossed = generate_scene(hard)
+        plain = generate_scene(dataclasses.replace(hard, instrument_crossing=False))
+        np.testing.assert_array_equal(crossed.texture, plain.texture)
+        for a, b in zip(crossed.instruments, plain.instruments):
+            np.testing.assert_array_equal(a.entry, b.entry)
+            assert (a.base_angle, a.depth_mid, a.enter, a.leave) == (
+                b.base_angle, b.depth_mid, b.enter, b.leave
+            )
+        changed = [
+            k for k, (a, b) in enumerate(zip(crossed.instruments, plain.instruments))
+            if a.fast != b.fast
+        ]
+        assert len(changed) == 1
+        front = changed[0]
+        assert crossed.instruments[front].fast[:-1] == plain.instruments[front].fast
+        assert hidden_by_the_other_instrument(crossed)
 
     def test_fast_motion_default_size(self):
         """Fast phases move instruments by more than 10 px a frame at 320x256, with blur."""

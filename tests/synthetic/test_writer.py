@@ -177,6 +177,30 @@ class TestEnsureDemo:
         assert info["config_hash"] == writer_module.config_hash(changed)
         assert not np.array_equal(cv2.imread(str(seq / "color" / "00000.jpg")), first)
 
+    def test_crossing_knob_keeps_the_cache_key_of_scenes_without_it(self):
+        """Adding ``instrument_crossing`` left easy / medium scenes as they were, so their cache
+        key is the one computed before the knob existed; 'hard' (crossing on) gets a new one."""
+        import dataclasses
+        import hashlib
+
+        def key_without_the_knob(cfg: SceneConfig) -> str:
+            config = dataclasses.asdict(cfg)
+            del config["instrument_crossing"]
+            payload = json.dumps(
+                {"config": config, "version": writer_module.GENERATOR_VERSION}, sort_keys=True
+            )
+            return hashlib.sha256(payload.encode()).hexdigest()[:16]
+
+        from tapkit.synthetic import difficulty_preset
+
+        for level in ("easy", "medium"):
+            cfg = difficulty_preset(level, seed=0)
+            assert writer_module.config_hash(cfg) == key_without_the_knob(cfg)
+        hard = difficulty_preset("hard", seed=0)
+        assert writer_module.config_hash(hard) != key_without_the_knob(hard)
+        one_tool = difficulty_preset("hard", seed=0, num_instruments=1)  # nothing to cross
+        assert writer_module.config_hash(one_tool) == key_without_the_knob(one_tool)
+
     def test_incomplete_sequence_regenerates(self, tmp_path):
         cfg = SceneConfig(seed=3, **SMALL)
         seq = ensure_demo(tmp_path, cfg)

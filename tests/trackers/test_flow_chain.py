@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from tapkit.builtin.config import FlowChainConfig
+from tapkit.testing import TrackerContract
 from tapkit.trackers.flow_chain import FlowChainTracker, sample_flow
 from tapkit.types import Queries
 
@@ -55,3 +56,8 @@ def test_cycle_failure_marks_occlusion_and_sticky_option():
     sticky = FlowChainConfig(cycle_threshold=1.0, relative_threshold=0.0, reacquire=False)
     tracks = FlowChainTracker(sticky).track_with_flows(queries, forward, backward, (W, H))
     assert tracks.occluded[0].tolist() == [False, False, True, True, True, True]
+
+
+class TestFlowChainContract(TrackerContract):
+    def make_component(self):
+        return FlowChainTracker(FlowChainConfig())
