@@ -5,12 +5,14 @@ an alpha channel is dropped, 16-bit images are scaled to 8 bits (``round(x / 257
 maps to 255), float images in [0, 1] are scaled by 255. Each conversion is logged once per
 folder at INFO. A file that cannot be decoded, or that is cut short (a JPEG without its end
 marker, a PNG without its IEND chunk: decoders may return a partial image with only a warning),
-is a :class:`~tapkit.errors.DataError` naming the file.
+is a :class:`~tapkit.errors.DataError` naming the file; so is a link named like a frame that
+points to nothing, and a gap in the numbering of the frame files (:func:`check_frame_numbering`).
 """
 
 from __future__ import annotations
 
 import logging
+import math
 import os
 import re
 from collections.abc import Sequence
@@ -22,6 +24,7 @@ from tapkit.errors import DataError
 
 __all__ = [
     "FRAME_SUFFIXES",
+    "check_frame_numbering",
     "decode_image",
     "list_frame_files",
     "natural_key",
@@ -41,6 +44,8 @@ _JPEG_SOI = b"\xff\xd8"
 _JPEG_EOI = b"\xff\xd9"
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 _PNG_IEND = b"IEND\xaeB`\x82"
+# <prefix><frame number><non-digit tail>: the last run of digits in a stem is the frame number.
+_NUMBERED_STEM = re.compile(r"^(.*?)(\d+)(\D*)$")
 
 
 def natural_key(name: str) -> tuple:
@@ -71,7 +76,8 @@ def list_frame_files(
         starting with ".") are skipped.
 
     Raises:
-        DataError: if ``folder`` does not exist or is not a folder.
+        DataError: if ``folder`` does not exist, is not a folder or cannot be listed, or if an
+            entry named like an image is a link to nothing (naming it).
     """
     folder = Path(folder)
     if not folder.exists():
@@ -85,13 +91,76 @@ def list_frame_files(
             hint="give a folder of images, or a video file with a video suffix (.mp4, .avi, .mov)",
         )
     accepted = {s.lower() for s in suffixes}
-    # Hidden files are skipped: macOS copies leave "._00000.jpg" resource forks beside frames.
-    files = [
-        p
-        for p in folder.iterdir()
-        if p.is_file() and p.suffix.lower() in accepted and not p.name.startswith(".")
-    ]
+    try:
+        # Hidden files are skipped: macOS copies leave "._00000.jpg" resource forks beside frames.
+        entries = [
+            p
+            for p in folder.iterdir()
+            if p.suffix.lower() in accepted and not p.name.startswith(".")
+        ]
+    except OSError as exc:
+        raise DataError(
+            f"cannot list {what} folder {folder}: {exc.strerror or exc}",
+            hint="check that the folder is readable",
+        ) from exc
+    files = []
+    for path in entries:
+        if path.is_file():
+            files.append(path)
+        elif path.is_symlink() and not path.exists():
+            # Skipping it would join the frames on either side as if they were neighbours.
+            raise DataError(
+                f"{what} file {path} is a link to {os.readlink(path)}, which does not exist",
+                hint="restore the file the link points to, or replace the link by the image",
+            )
     return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def check_frame_numbering(files: Sequence[Path], source: Path | str = "") -> None:
+    """Refuse frame files whose numbers have a gap (``000.png, 001.png, 003.png``).
+
+    Consecutive files are taken as equally spaced in time, so a lost file would silently make
+    two frames that are not neighbours look like neighbours. Numbers with one constant step
+    (every 5th frame exported: ``00000, 00005, ...``) are a complete sequence. Names that do not
+    all follow one ``<prefix><number><tail>`` pattern are not checked.
+
+    Args:
+        files: the frame files of one folder, in natural name order.
+        source: the folder, for the message.
+
+    Raises:
+        DataError: naming the first missing frame number and the files on either side.
+
+    Example:
+        >>> check_frame_numbering([Path("000.png"), Path("001.png"), Path("003.png")], "f")
+        Traceback (most recent call last):
+        ...
+        tapkit.errors.DataError: frame folder f: frame number 2 is missing ...
+    """
+    matches = [_NUMBERED_STEM.match(p.stem) for p in files]
+    if len(files) < 3 or not all(matches):
+        return
+    if len({(m.group(1), m.group(3)) for m in matches}) != 1:  # type: ignore[union-attr]
+        return
+    by_number: dict[int, Path] = {}
+    for path, match in zip(files, matches):
+        by_number.setdefault(int(match.group(2)), path)  # type: ignore[union-attr]
+    numbers = sorted(by_number)
+    steps = [b - a for a, b in zip(numbers, numbers[1:])]
+    if len(steps) < 2:
+        return
+    step = math.gcd(*steps)
+    if all(s == step for s in steps):
+        return
+    i = next(i for i, s in enumerate(steps) if s != step)
+    missing = sum(s // step - 1 for s in steps)
+    raise DataError(
+        f"frame folder {source or files[0].parent}: frame number {numbers[i] + step} is "
+        f"missing ({by_number[numbers[i]].name} is followed by {by_number[numbers[i + 1]].name}; "
+        f"{missing} frame number(s) missing in all)",
+        hint="restore the missing frames; if they were removed on purpose, renumber the files "
+        "without gaps (consecutive files are taken as equally spaced in time)",
+    )
 
 
 def select_indices(count: int, max_frames: int | None = None, stride: int = 1) -> np.ndarray:
@@ -280,8 +349,9 @@ def read_frames(
 
     Raises:
         DataError: naming the folder or file, for a missing or empty folder, an unreadable or
-            truncated file, frames of different sizes (naming two files and their sizes), or
-            fewer than ``min_frames`` frames.
+            truncated file, a gap in the frame numbers (:func:`check_frame_numbering`), frames
+            of different sizes (naming two files and their sizes), or fewer than
+            ``min_frames`` frames.
 
     Example:
         >>> import tempfile, cv2
@@ -298,6 +368,7 @@ def read_frames(
             f"frame folder {folder} holds no images ({', '.join(FRAME_SUFFIXES)})",
             hint="point at the folder that holds the frames themselves",
         )
+    check_frame_numbering(files, folder)
     return read_frame_files(
         [files[i] for i in select_indices(len(files), max_frames, stride)],
         source=folder,

@@ -29,7 +29,11 @@ _GROUPS = (TOOL, TISSUE, UNKNOWN)
 
 
 def validate_queries(
-    queries: Queries, num_frames: int, size: tuple[int, int], source: str = "queries"
+    queries: Queries,
+    num_frames: int,
+    size: tuple[int, int],
+    source: str = "queries",
+    hint: str | None = None,
 ) -> Queries:
     """Check that every query is at a frame of the clip and inside the frame.
 
@@ -38,6 +42,8 @@ def validate_queries(
         num_frames: T.
         size: ``(W, H)``.
         source: where they came from, for the message.
+        hint: what to do about a query outside the frame, if the query-file advice does not
+            fit the source.
 
     Returns:
         ``queries`` unchanged.
@@ -71,7 +77,8 @@ def validate_queries(
         raise DataError(
             f"{source}: query {i} at (x={float(x[i]):.6g}, y={float(y[i]):.6g}) is outside the "
             f"{width}x{height} frame ({bad_xy.size} such queries)",
-            hint="query files are (t, y, x) in pixels of the input frames; check the column "
+            hint=hint
+            or "query files are (t, y, x) in pixels of the input frames; check the column "
             "order and the resolution they were made at",
         )
     bad_group = np.flatnonzero(~np.isin(queries.group, _GROUPS))
@@ -83,6 +90,21 @@ def validate_queries(
             hint="the 4th column of a query file is the group",
         )
     return queries
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    """``np.load`` of a query ``.npy``, any failure on damaged bytes as a DataError naming it."""
+    try:
+        return np.load(path, allow_pickle=False)
+    except OSError:
+        raise
+    except Exception as exc:
+        # A damaged header is parsed as a Python literal: besides ValueError it can raise
+        # tokenize.TokenError, SyntaxError, MemoryError, RecursionError, EOFError, ...
+        raise DataError(
+            f"cannot read query file {path}: not a valid .npy file ({type(exc).__name__}: {exc})",
+            hint="re-save it with numpy.save, or give a text file of (t, y, x) rows",
+        ) from exc
 
 
 def read_queries(
@@ -112,7 +134,7 @@ def read_queries(
         )
     try:
         if path.suffix.lower() == ".npy":
-            array = np.load(path, allow_pickle=False)
+            array = _load_npy(path)
         else:
             rows = []
             for line in path.read_text().splitlines():
@@ -129,7 +151,7 @@ def read_queries(
             hint="a query file is a .npy or text file of (t, y, x) rows",
         ) from exc
     array = np.asarray(array)
-    if array.ndim != 2 or array.shape[1] not in (3, 4) or not np.issubdtype(array.dtype, np.number):
+    if array.ndim != 2 or array.shape[1] not in (3, 4) or array.dtype.kind not in "iuf":
         raise DataError(
             f"query file {path} holds an array of shape {array.shape} ({array.dtype}); "
             "expected [N, 3] (t, y, x) or [N, 4] (t, y, x, group)",
@@ -137,7 +159,8 @@ def read_queries(
         )
     array = array.astype(np.float64)
     t = array[:, 0]
-    bad = np.flatnonzero(~np.isfinite(t) | (np.abs(t - np.rint(t)) > 1e-6))
+    # Beyond 2**31 a "frame index" is not one (and would wrap around in int64).
+    bad = np.flatnonzero(~np.isfinite(t) | (np.abs(t - np.rint(t)) > 1e-6) | (np.abs(t) > 2**31))
     if bad.size:
         i = int(bad[0])
         raise DataError(
@@ -155,7 +178,8 @@ def read_queries(
                 hint="the 4th column is the group: 1 tool, 0 tissue, -1 unknown",
             )
         group = g.astype(np.int8)
-    queries = Queries.from_tyx(array[:, :3], group=group)
+    with np.errstate(over="ignore"):  # beyond float32: inf, refused as outside the frame
+        queries = Queries.from_tyx(array[:, :3], group=group)
     if num_frames is not None and size is not None:
         validate_queries(queries, num_frames, size, source=f"query file {path}")
     return queries

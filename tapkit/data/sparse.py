@@ -21,8 +21,14 @@ from pathlib import Path
 
 import numpy as np
 
-from tapkit.data.frames import list_frame_files, read_frame_files, select_indices
+from tapkit.data.frames import (
+    check_frame_numbering,
+    list_frame_files,
+    read_frame_files,
+    select_indices,
+)
 from tapkit.data.masks import DEFAULT_MASK_THRESHOLD, read_masks
+from tapkit.data.queries import validate_queries
 from tapkit.data.truth import check_array, select_truth_frames
 from tapkit.data.video import DEFAULT_FPS
 from tapkit.errors import DataError
@@ -133,10 +139,19 @@ def read_sparse(
     frame_files = list_frame_files(color)
     if not frame_files:
         raise DataError(f"frame folder {color} holds no images", hint="check data.path")
+    check_frame_numbering(frame_files, color)
     index = select_indices(len(frame_files), max_frames, stride)
     frames = read_frame_files([frame_files[i] for i in index], source=color)
     tracks_path = Path(tracks) if tracks is not None else folder / "tracks.npz"
     truth = read_sparse_tracks(tracks_path, num_frames=len(frame_files))
+    if len(truth.queries):
+        validate_queries(
+            truth.queries,
+            len(frame_files),
+            (frames.shape[2], frames.shape[1]),
+            source=f"{tracks_path}: query_points",
+            hint="query_points are (t, y, x) in pixels of the frames in color/",
+        )
     truth = select_truth_frames(truth, index, source=str(tracks_path))
     masks = None
     mask_folder = _mask_folder(folder)

@@ -28,8 +28,14 @@ from typing import Any
 
 import numpy as np
 
-from tapkit.data.frames import list_frame_files, read_frame_files, select_indices
+from tapkit.data.frames import (
+    check_frame_numbering,
+    list_frame_files,
+    read_frame_files,
+    select_indices,
+)
 from tapkit.data.masks import DEFAULT_MASK_THRESHOLD, read_masks
+from tapkit.data.queries import validate_queries
 from tapkit.data.safe_pickle import safe_load_pickle
 from tapkit.data.truth import check_array, select_truth_frames
 from tapkit.data.video import DEFAULT_FPS
@@ -56,6 +62,16 @@ GROUPS = (("tools", TOOL), ("tissue", TISSUE))
 #: Values of ``out_of_view``.
 OUT_OF_VIEW_RULES = ("occluded", "unlabelled")
 _GROUP_KEYS = ("query_points", "target_points", "occluded", "trackgroup")
+
+
+def _check_numeric(array: np.ndarray, key: str, source: str) -> np.ndarray:
+    """``array`` if it holds booleans, integers or real floats; else a DataError naming ``key``."""
+    if array.dtype.kind not in "biuf":
+        raise DataError(
+            f"{source}: {key!r} holds {array.dtype} values; expected numbers",
+            hint="see docs/formats.md for the annotation keys and types",
+        )
+    return array
 
 
 def _data_folder(root: Path) -> Path:
@@ -153,7 +169,10 @@ def read_surgicalmotion_annotation(
         ``[T, H, W, 3]`` if it has one (else None).
 
     Raises:
-        DataError: naming the file and the key, for a missing key or a wrong shape.
+        DataError: naming the file and the key, for a missing key or a wrong shape; naming
+            the file, the group, the query's row and its value, for a query point outside the
+            frame (``size``, else the ``video``'s) or outside ``[0, T)``. Target points may
+            leave the frame; query points may not.
     """
     path = Path(path)
     if out_of_view not in OUT_OF_VIEW_RULES:
@@ -191,12 +210,14 @@ def read_surgicalmotion_annotation(
                 f"{size[0]}x{size[1]}",
                 hint="the annotation belongs to frames of another size; check the sequence",
             )
+        if size is None:
+            size = (video.shape[2], video.shape[1])
 
     tyx_parts, xy_parts, occ_parts, group_parts = [], [], [], []
     for group, label in GROUPS:
         if group not in annotation:
             raise DataError(
-                f"{source}: no {group!r} key (found {sorted(annotation)})",
+                f"{source}: no {group!r} key (found {sorted(map(str, annotation))})",
                 hint="a SurgicalMotion annotation has 'tools' and 'tissue' dicts (docs/formats.md)",
             )
         part = annotation[group]
@@ -212,6 +233,8 @@ def read_surgicalmotion_annotation(
         tyx = check_array(part["query_points"], f"{group}.query_points", source, 3, last=3)
         xy = check_array(part["target_points"], f"{group}.target_points", source, 4, last=2)
         occ = check_array(part["occluded"], f"{group}.occluded", source, 3)
+        for array, key in ((tyx, "query_points"), (xy, "target_points"), (occ, "occluded")):
+            _check_numeric(array, f"{group}.{key}", source)
         n = tyx.shape[1]
         t_file = xy.shape[2]
         if num_frames is None:
@@ -227,6 +250,15 @@ def read_surgicalmotion_annotation(
                 f"{source}: {group}.target_points covers {t_file} frames but the sequence "
                 f"has {num_frames}",
                 hint="the annotation belongs to another version of the sequence",
+            )
+        if n and size is not None:
+            validate_queries(
+                Queries.from_tyx(tyx[0]),
+                num_frames,
+                size,
+                source=f"{source}: {group}.query_points",
+                hint="query_points are (t, y, x) in pixels of the frames; the annotation may "
+                "belong to frames of another size",
             )
         tyx_parts.append(tyx[0].astype(np.float64))
         xy_parts.append(xy[0].astype(np.float32))
@@ -303,6 +335,7 @@ def read_surgicalmotion(
     truth: GroundTruth | None = None
     ann_video: np.ndarray | None = None
     if frame_files:
+        check_frame_numbering(frame_files, color)
         index = select_indices(len(frame_files), max_frames, stride)
         frames = read_frame_files([frame_files[i] for i in index], source=color)
         total = len(frame_files)

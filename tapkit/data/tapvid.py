@@ -3,7 +3,10 @@
 The file is a dict ``video_name -> {video, points, occluded}`` (DAVIS) or a list of such dicts
 (Kinetics, RGB-Stacking): ``video`` uint8 ``[T, H, W, 3]`` RGB or a list of encoded JPEG / PNG
 frames, ``points`` float ``[N, T, 2]`` (x, y) normalised so that (0, 0) is the top-left *corner*
-of the image and (1, 1) the bottom-right corner, ``occluded`` bool ``[N, T]``.
+of the image and (1, 1) the bottom-right corner, ``occluded`` bool ``[N, T]``. The ``.npz``
+alternative (no unpickling) holds the same arrays under the keys ``<video_name>/video``,
+``<video_name>/points``, ``<video_name>/occluded``, videos in file order; ``video`` is then
+always uint8 ``[T, H, W, 3]`` (:func:`tapvid_to_npz_dict` decodes encoded frames).
 
 Pixel mapping. tapnet's readers multiply by the frame size (``x * W``), a corner-origin pixel
 coordinate. tapkit's origin is the centre of the top-left pixel, half a pixel further in, so::
@@ -25,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from tapkit.data.frames import select_indices, to_rgb8
+from tapkit.data.queries import validate_queries
 from tapkit.data.safe_pickle import safe_load_pickle
 from tapkit.data.truth import check_array, select_truth_frames
 from tapkit.errors import DataError
@@ -38,12 +42,15 @@ __all__ = [
     "pixels_to_normalised",
     "read_tapvid",
     "read_tapvid_all",
+    "tapvid_to_npz_dict",
 ]
 
 #: Query sampling rules (tapnet's names).
 QUERY_MODES = ("first", "strided")
 #: TAP-Vid's frame rates are not stored; DAVIS is 24 fps, Kinetics clips are resampled to 25.
 _TAPVID_FPS = 25.0
+#: The keys of one video's entry, in a pkl entry and after ``<video_name>/`` in an npz.
+_ENTRY_KEYS = ("video", "points", "occluded")
 
 
 def normalised_to_pixels(points: np.ndarray, size: tuple[int, int]) -> np.ndarray:
@@ -63,8 +70,52 @@ def pixels_to_normalised(xy: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     return ((np.asarray(xy, dtype=np.float64) + 0.5) / scale).astype(np.float32)
 
 
+def tapvid_to_npz_dict(content: dict | list) -> dict[str, np.ndarray]:
+    """Flatten a loaded TAP-Vid pkl (dict or list of entries) to the ``.npz`` keys.
+
+    Encoded frames are decoded, so that the npz needs no pickle.
+
+    Example:
+        >>> entry = {"video": np.zeros((2, 1, 1, 3), np.uint8), "points": np.zeros((0, 2, 2)),
+        ...          "occluded": np.zeros((0, 2), bool)}
+        >>> sorted(tapvid_to_npz_dict({"bear": entry}))
+        ['bear/occluded', 'bear/points', 'bear/video']
+    """
+    items = content.items() if isinstance(content, dict) else enumerate(content)
+    flat: dict[str, np.ndarray] = {}
+    for name, entry in items:
+        for key in _ENTRY_KEYS:
+            value = entry[key]
+            if key == "video":
+                value = _decode_video(value, f"video {name!r}")
+            flat[f"{name}/{key}"] = np.asarray(value)
+    return flat
+
+
+def _load_tapvid_npz(path: Path) -> dict[str, dict[str, Any]]:
+    """The ``name -> entry`` dict of a TAP-Vid ``.npz`` (module doc)."""
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            flat = {key: npz[key] for key in npz.files}
+    except Exception as exc:
+        raise DataError(
+            f"cannot read TAP-Vid file {path}: {type(exc).__name__}: {exc}",
+            hint="the file may be truncated or not an npz; re-create it (docs/formats.md)",
+        ) from exc
+    entries: dict[str, dict[str, Any]] = {}
+    for key, array in flat.items():
+        name, _, field = key.rpartition("/")
+        if not name or field not in _ENTRY_KEYS:
+            raise DataError(
+                f"TAP-Vid file {path}: key {key!r} is not <video_name>/video, /points or /occluded",
+                hint="see docs/formats.md (TAP-Vid npz)",
+            )
+        entries.setdefault(name, {})[field] = array
+    return entries
+
+
 def load_tapvid_file(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
-    """Load a TAP-Vid pkl as an ordered ``name -> entry`` dict.
+    """Load a TAP-Vid pkl or npz as an ordered ``name -> entry`` dict.
 
     A list (Kinetics, RGB-Stacking) is named by position: ``"0"``, ``"1"``, ...
 
@@ -75,7 +126,7 @@ def load_tapvid_file(path: str | os.PathLike) -> dict[str, dict[str, Any]]:
     path = Path(path)
     if not path.is_file():
         raise DataError(f"TAP-Vid file {path} does not exist", hint="check data.path")
-    content = safe_load_pickle(path)
+    content = _load_tapvid_npz(path) if path.suffix.lower() == ".npz" else safe_load_pickle(path)
     if isinstance(content, dict):
         entries = {str(k): v for k, v in content.items()}
     elif isinstance(content, list | tuple):
@@ -143,13 +194,20 @@ def _entry_to_clip(
     for key in ("video", "points", "occluded"):
         if key not in entry:
             raise DataError(
-                f"{source}: video {name!r} has no {key!r} (found {sorted(entry)})",
+                f"{source}: video {name!r} has no {key!r} (found {sorted(map(str, entry))})",
                 hint="a TAP-Vid entry has 'video', 'points' and 'occluded'",
             )
     where = f"{source} [{name}]"
     frames = _decode_video(entry["video"], where)
     points = check_array(entry["points"], "points", where, 3, last=2)
-    occluded = check_array(entry["occluded"], "occluded", where, 2).astype(bool)
+    occluded = check_array(entry["occluded"], "occluded", where, 2)
+    for key, array in (("points", points), ("occluded", occluded)):
+        if array.dtype.kind not in "biuf":  # numeric strings would otherwise be parsed
+            raise DataError(
+                f"{where}: {key!r} holds {array.dtype} values; expected numbers",
+                hint="see docs/formats.md (TAP-Vid)",
+            )
+    occluded = occluded.astype(bool)
     num_frames, height, width = frames.shape[:3]
     if points.shape[1] != num_frames or occluded.shape != points.shape[:2]:
         raise DataError(
@@ -170,6 +228,15 @@ def _entry_to_clip(
         tracks=Tracks(sampled["target_points"][0], sampled["occluded"][0]),
         labelled=np.ones(sampled["occluded"][0].shape, dtype=bool),
     )
+    if len(truth.queries):  # tracks may leave the frame; a query point may not
+        validate_queries(
+            truth.queries,
+            num_frames,
+            (width, height),
+            source=f"{where}: query sampled from 'points'",
+            hint="'points' are (x, y) normalised to [0, 1]; a visible point outside it is a "
+            "damaged entry (mark it occluded or fix the file)",
+        )
     index = select_indices(num_frames, max_frames, stride)
     if len(index) < 2:
         raise DataError(f"{where}: fewer than 2 frames after selection", hint="check max_frames")
@@ -204,7 +271,7 @@ def read_tapvid(
     """Read one video of a TAP-Vid pkl as a clip with ground truth and queries.
 
     Args:
-        path: the ``.pkl`` file (e.g. ``tapvid_davis.pkl``).
+        path: the ``.pkl`` file (e.g. ``tapvid_davis.pkl``), or its ``.npz`` form (module doc).
         video: the video's name, or its position in the file (int or digit string that is not
             itself a name); None: the first video.
         query_mode: ``"first"`` or ``"strided"`` (tapnet's samplers).

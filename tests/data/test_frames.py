@@ -25,10 +25,10 @@ class TestReadFrames:
         np.testing.assert_array_equal(out, frames)  # RGB in, RGB out (no BGR swap left)
 
     def test_natural_numeric_order(self, tmp_path, helpers):
-        frames = np.stack([np.full((4, 4, 3), v, np.uint8) for v in (1, 2, 10)])
-        helpers.write_frame_folder(tmp_path / "f", frames, names=["f1.png", "f2.png", "f10.png"])
+        frames = np.stack([np.full((4, 4, 3), v, np.uint8) for v in (8, 9, 10)])
+        helpers.write_frame_folder(tmp_path / "f", frames, names=["f8.png", "f9.png", "f10.png"])
         out = read_frames(tmp_path / "f")
-        assert out[:, 0, 0, 0].tolist() == [1, 2, 10]
+        assert out[:, 0, 0, 0].tolist() == [8, 9, 10]  # "f10" < "f8" as text
 
     def test_mixed_suffixes_and_other_files(self, tmp_path, helpers):
         folder = tmp_path / "f"
@@ -206,3 +206,54 @@ def test_property_frames_read_back_as_rgb8(kind, t, h, w, seed):
     else:
         expected = expected[..., [2, 1, 0]]  # BGR(A) -> RGB, alpha dropped
     np.testing.assert_array_equal(out, expected.astype(np.uint8))
+
+
+class TestMissingFrames:
+    """A frame lost from a folder is an error, not a silent jump between frames."""
+
+    def test_gap_in_numbering_names_the_missing_number(self, tmp_path, helpers):
+        folder = tmp_path / "f"
+        names = ["000.png", "001.png", "003.png"]
+        helpers.write_frame_folder(folder, helpers.random_frames(3), names=names)
+        with pytest.raises(DataError, match="frame number 2 is missing") as info:
+            read_frames(folder)
+        message = str(info.value)
+        assert "001.png" in message and "003.png" in message and str(folder) in message
+        assert "renumber" in info.value.hint
+
+    def test_constant_step_and_unnumbered_names_are_complete(self, tmp_path, helpers):
+        names = ["frame_00000.jpg", "frame_00005.jpg", "frame_00010.jpg"]
+        helpers.write_frame_folder(tmp_path / "every5", helpers.random_frames(3), names=names)
+        assert read_frames(tmp_path / "every5").shape[0] == 3
+        names = ["left.png", "middle.png", "right.png"]
+        helpers.write_frame_folder(tmp_path / "named", helpers.random_frames(3), names=names)
+        assert read_frames(tmp_path / "named").shape[0] == 3
+
+    def test_gap_in_a_constant_step_is_found(self, tmp_path, helpers):
+        names = ["00000.png", "00005.png", "00010.png", "00020.png"]
+        helpers.write_frame_folder(tmp_path / "f", helpers.random_frames(4), names=names)
+        with pytest.raises(DataError, match="frame number 15 is missing"):
+            read_frames(tmp_path / "f")
+
+    def test_dangling_link_is_named(self, tmp_path, helpers):
+        folder = tmp_path / "f"
+        helpers.write_frame_folder(folder, helpers.random_frames(3))
+        (folder / "00003.png").symlink_to(tmp_path / "gone.png")
+        with pytest.raises(DataError, match="does not exist") as info:
+            read_frames(folder)
+        assert "00003.png" in str(info.value) and "gone.png" in str(info.value)
+
+    def test_permission_denied_is_named(self, tmp_path, helpers, monkeypatch):
+        # chmod 000 does not stop root (tests may run as root): refuse the read itself.
+        folder = tmp_path / "f"
+        paths = helpers.write_frame_folder(folder, helpers.random_frames(3))
+        read_bytes = Path.read_bytes
+
+        def denied(self):
+            if self == paths[1]:
+                raise PermissionError(13, "Permission denied", str(self))
+            return read_bytes(self)
+
+        monkeypatch.setattr(Path, "read_bytes", denied)
+        with pytest.raises(DataError, match="cannot read frame file .*00001.png: Permission"):
+            read_frames(folder)

@@ -126,3 +126,31 @@ def test_property_validation_accepts_exactly_the_frame(t, w, h, data):
     else:
         with pytest.raises(DataError, match="query \\d+"):
             validate_queries(queries, t, (w, h))
+
+
+@pytest.mark.parametrize(
+    "old, new",
+    [
+        (b"(2, 3)", b"(2, 3 "),  # unclosed bracket: tokenize.TokenError inside np.load
+        (b"'descr'", b"'descr "),  # broken string: ValueError
+        (b"'shape': (2, 3)", b"'shape': (2, 3) + 1"),  # not a literal
+    ],
+)
+def test_damaged_npy_header_is_a_clear_error(tmp_path, old, new):
+    path = tmp_path / "q.npy"
+    np.save(path, np.zeros((2, 3)))
+    data = path.read_bytes()
+    assert old in data
+    path.write_bytes(data.replace(old, new, 1))
+    with pytest.raises(DataError, match="cannot read query file .*q.npy") as info:
+        read_queries(path, num_frames=4, size=(10, 8))
+    assert "numpy.save" in info.value.hint
+
+
+def test_huge_and_complex_values_are_refused(tmp_path):
+    np.save(tmp_path / "q.npy", np.array([[1e300, 1.0, 2.0]]))
+    with pytest.raises(DataError, match="not an integer frame index"):
+        read_queries(tmp_path / "q.npy")
+    np.save(tmp_path / "c.npy", np.zeros((2, 3), np.complex64))
+    with pytest.raises(DataError, match="expected \\[N, 3\\]"):
+        read_queries(tmp_path / "c.npy")

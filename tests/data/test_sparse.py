@@ -121,3 +121,21 @@ class TestSparseErrors:
         (tmp_path / "clip" / "color" / "00005.png").unlink()
         with pytest.raises(DataError, match="covers 6 frames but the folder has 5"):
             read_sparse(tmp_path / "clip")
+
+
+class TestSparseQueriesAndFrames:
+    def test_query_outside_the_frame(self, tmp_path, helpers):
+        _write_sparse(tmp_path / "clip", helpers)
+        path = tmp_path / "clip" / "tracks.npz"
+        arrays = dict(np.load(path))
+        arrays["query_points"][2] = (0, 4.0, 40.0)  # x=40 in a 12-px-wide frame
+        np.savez(path, **arrays)
+        with pytest.raises(DataError, match=r"query 2 at \(x=40, y=4\) is outside") as info:
+            read_sparse(tmp_path / "clip")
+        assert "tracks.npz" in str(info.value)
+
+    def test_gap_in_frames(self, tmp_path, helpers):
+        _write_sparse(tmp_path / "clip", helpers, t=6)
+        (tmp_path / "clip" / "color" / "00003.png").unlink()
+        with pytest.raises(DataError, match="frame number 3 is missing"):
+            read_sparse(tmp_path / "clip")

@@ -168,3 +168,63 @@ def test_round_trip_with_the_synthetic_writer(tmp_path):
     assert np.isnan(truth.tracks.xy[~in_view]).all()
     np.testing.assert_array_equal(truth.tracks.occluded, scene.occluded[order] | ~in_view)
     np.testing.assert_allclose(truth.queries.to_tyx(), scene.query_points[order], atol=1e-4)
+
+
+class TestAnnotationQueriesInsideTheFrame:
+    """Query points must lie in the frame and in [0, T); target points may leave it."""
+
+    @pytest.mark.parametrize("annotation", ["pkl", "npz"])
+    def test_query_outside_the_frame_names_file_row_and_value(self, tmp_path, helpers, annotation):
+        from tapkit.data.surgicalmotion import annotation_to_npz_dict
+
+        ann = helpers.make_surgicalmotion(tmp_path, h=16, w=20, annotation=annotation)
+        ann.pop("masks")
+        ann["tissue"]["query_points"][0, 1] = (0, 500.0, 3.0)  # (t, y, x): y=500 in 16 px
+        folder = tmp_path / "Anotation"
+        if annotation == "pkl":
+            (folder / "seq01.pkl").write_bytes(pickle.dumps(ann))
+        else:
+            np.savez(folder / "seq01.npz", **annotation_to_npz_dict(ann))
+        with pytest.raises(DataError, match="outside the 20x16 frame") as info:
+            read_surgicalmotion(tmp_path, "seq01")
+        message = str(info.value)
+        assert f"seq01.{annotation}" in message and "tissue.query_points" in message
+        assert "query 1" in message and "y=500" in message
+
+    def test_query_frame_outside_the_clip(self, tmp_path, helpers):
+        ann = helpers.make_surgicalmotion(tmp_path, t=5)
+        ann.pop("masks")
+        ann["tools"]["query_points"][0, 0, 0] = 7
+        (tmp_path / "Anotation" / "seq01.pkl").write_bytes(pickle.dumps(ann))
+        with pytest.raises(DataError, match=r"tools.query_points: query 0 is at frame t=7"):
+            read_surgicalmotion(tmp_path, "seq01")
+
+    def test_annotation_alone_is_checked_against_its_video(self, tmp_path, helpers):
+        ann = helpers.surgicalmotion_annotation(5, 16, 20)
+        ann["tools"]["query_points"][0, 1] = (0, 3.0, -4.0)
+        path = tmp_path / "seq.pkl"
+        path.write_bytes(pickle.dumps(ann))
+        with pytest.raises(DataError, match=r"query 1 at \(x=-4, y=3\)"):
+            read_surgicalmotion_annotation(path)
+
+    def test_target_points_may_leave_the_frame(self, tmp_path, helpers):
+        ann = helpers.make_surgicalmotion(tmp_path, t=5, h=16, w=20)
+        ann.pop("masks")
+        ann["tissue"]["target_points"][0, 0, 3] = (27.0, 5.0)  # right of the frame, visible
+        (tmp_path / "Anotation" / "seq01.pkl").write_bytes(pickle.dumps(ann))
+        clip = read_surgicalmotion(tmp_path, "seq01")
+        assert clip.truth.tracks.xy[2, 3].tolist() == [27.0, 5.0]
+
+    def test_gap_in_color_frames(self, tmp_path, helpers):
+        helpers.make_surgicalmotion(tmp_path, t=5)
+        (tmp_path / "data" / "seq01" / "color" / "00002.png").unlink()
+        with pytest.raises(DataError, match="frame number 2 is missing"):
+            read_surgicalmotion(tmp_path, "seq01")
+
+    def test_non_numeric_arrays_refused(self, tmp_path, helpers):
+        ann = helpers.make_surgicalmotion(tmp_path)
+        ann.pop("masks")
+        ann["tools"]["occluded"] = np.full((1, 2, 5), "no")
+        (tmp_path / "Anotation" / "seq01.pkl").write_bytes(pickle.dumps(ann))
+        with pytest.raises(DataError, match="'tools.occluded' holds <U2 values"):
+            read_surgicalmotion(tmp_path, "seq01")

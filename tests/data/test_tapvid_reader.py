@@ -157,3 +157,64 @@ class TestTapVidErrors:
         path = _write(tmp_path / "davis.pkl", {"bear": entry})
         with pytest.raises(DataError, match="cannot sample queries"):
             read_tapvid(path)
+
+
+class TestTapVidQueriesInsideTheFrame:
+    def test_query_outside_the_frame_names_file_video_row_and_value(self, tmp_path):
+        entry = _entry()
+        entry["points"][1, 0] = (0.5, 1.5)  # track 1 is queried at frame 0: y beyond the bottom
+        path = _write(tmp_path / "davis.pkl", {"bear": entry})
+        with pytest.raises(DataError, match="outside the 10x8 frame") as info:
+            read_tapvid(path)
+        message = str(info.value)
+        assert "davis.pkl" in message and "bear" in message
+        assert "query 1 at (x=4.5, y=11.5)" in message
+
+    def test_tracks_may_leave_the_frame_after_the_query(self, tmp_path):
+        entry = _entry()
+        entry["points"][1, 4] = (1.3, 0.5)
+        clip = read_tapvid(_write(tmp_path / "davis.pkl", {"bear": entry}))
+        assert clip.truth.tracks.xy[1, 4, 0] == pytest.approx(1.3 * 10 - 0.5)
+
+
+class TestTapVidNpz:
+    def test_npz_gives_the_same_clips_as_the_pkl(self, tmp_path):
+        from tapkit.data.tapvid import tapvid_to_npz_dict
+
+        encoded = _entry(seed=1)
+        encoded["video"] = [
+            cv2.imencode(".png", f[..., ::-1])[1].tobytes() for f in encoded["video"]
+        ]
+        content = {"bear": _entry(), "dog-agility_2": encoded}
+        pkl = _write(tmp_path / "davis.pkl", content)
+        npz = tmp_path / "davis.npz"
+        np.savez(npz, **tapvid_to_npz_dict(content))
+        assert list_tapvid_videos(npz) == list_tapvid_videos(pkl) == ["bear", "dog-agility_2"]
+        for kwargs in ({}, {"query_mode": "strided", "query_stride": 2, "stride": 2}):
+            for a, b in zip(read_tapvid_all(pkl, **kwargs), read_tapvid_all(npz, **kwargs)):
+                assert a.name == b.name and a.fps == b.fps
+                np.testing.assert_array_equal(a.frames, b.frames)
+                np.testing.assert_array_equal(a.truth.queries.to_tyx(), b.truth.queries.to_tyx())
+                np.testing.assert_array_equal(a.truth.tracks.xy, b.truth.tracks.xy)
+                np.testing.assert_array_equal(a.truth.tracks.occluded, b.truth.tracks.occluded)
+                np.testing.assert_array_equal(a.truth.labelled, b.truth.labelled)
+
+    def test_list_pkl_converts_with_positional_names(self, tmp_path):
+        from tapkit.data.tapvid import tapvid_to_npz_dict
+
+        npz = tmp_path / "kinetics.npz"
+        np.savez(npz, **tapvid_to_npz_dict([_entry(), _entry(seed=1)]))
+        assert list_tapvid_videos(npz) == ["0", "1"]
+        np.testing.assert_array_equal(read_tapvid(npz, 1).frames, _entry(seed=1)["video"])
+
+    def test_bad_npz(self, tmp_path):
+        npz = tmp_path / "bad.npz"
+        np.savez(npz, video=np.zeros((2, 4, 4, 3), np.uint8))
+        with pytest.raises(DataError, match="key 'video' is not <video_name>/video"):
+            read_tapvid(npz)
+        np.savez(npz, **{"bear/video": np.zeros((2, 4, 4, 3), np.uint8)})
+        with pytest.raises(DataError, match="video 'bear' has no 'points'"):
+            read_tapvid(npz)
+        npz.write_bytes(b"PK\x03\x04 damaged")
+        with pytest.raises(DataError, match="cannot read TAP-Vid file .*bad.npz"):
+            read_tapvid(npz)
