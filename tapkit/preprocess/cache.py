@@ -24,6 +24,10 @@ the stored result, plus :data:`FORMAT_VERSION`:
   config) and the match fields;
 - mask key: the mask provider (class, describe, config) and a hash of ``clip.masks``.
 
+A component's fingerprint also holds the size and a digest of the first and last MiB of the
+checkpoint file it names (:func:`checkpoint_fingerprint`), so that a new file at the same path
+(a re-downloaded ``auto`` checkpoint, a fine-tuned copy) recomputes what it produced.
+
 Splitting the key this way means changing the matcher or the masks never recomputes flows,
 the expensive part. Each pair is one file, written to a temporary name in the same folder and
 renamed with ``os.replace`` (atomic on POSIX), so an interrupted run leaves only whole files, and
@@ -79,12 +83,68 @@ def array_hash(array: np.ndarray | None) -> str | None:
     return digest.hexdigest()
 
 
+#: ``checkpoint`` values that name no file: a weight-free, random-weight or unresolved one.
+_NO_CHECKPOINT_FILE = frozenset({"", "auto", "none", "random", "null"})
+
+#: Bytes read at each end of a checkpoint file for its digest.
+_CHECKPOINT_END_BYTES = 1 << 20
+
+
+def file_fingerprint(path: Path) -> dict[str, Any]:
+    """Size and SHA-256 of the first and last MiB of a file (the whole file if under 2 MiB).
+
+    Cheap on multi-GB checkpoints and content-based, so a copy or ``touch`` keeps the cache
+    while a different file at the same path does not. A torch checkpoint is a zip whose
+    directory, at the end of the file, holds a CRC-32 of every tensor: the last MiB changes
+    whenever any weight does.
+    """
+    size = path.stat().st_size
+    digest = hashlib.sha256(f"{size}|".encode())
+    with path.open("rb") as handle:
+        digest.update(handle.read(_CHECKPOINT_END_BYTES))
+        if size > _CHECKPOINT_END_BYTES:
+            handle.seek(max(_CHECKPOINT_END_BYTES, size - _CHECKPOINT_END_BYTES))
+            digest.update(handle.read())
+    return {"size": size, "sha256_ends": digest.hexdigest()}
+
+
+def checkpoint_fingerprint(
+    component: Any, described: Mapping[str, Any] | None = None
+) -> dict[str, dict[str, Any]] | None:
+    """``{path: file_fingerprint(path)}`` of the checkpoint files a component names.
+
+    Looks at ``describe()["checkpoint"]`` (the resolved path the weighted components report;
+    pass ``described`` when ``describe()`` has already been called), a ``checkpoint``
+    attribute and ``config.checkpoint``; values that are not an existing file (``"auto"``,
+    ``"random"``, ``"none"``, None) are skipped. None when no file is named.
+    """
+    if described is None:
+        described = component.describe()
+    candidates = [
+        described.get("checkpoint") if isinstance(described, Mapping) else None,
+        getattr(component, "checkpoint", None),
+        getattr(getattr(component, "config", None), "checkpoint", None),
+    ]
+    files: dict[str, dict[str, Any]] = {}
+    for value in candidates:
+        if not isinstance(value, (str, os.PathLike)) or str(value) in _NO_CHECKPOINT_FILE:
+            continue
+        path = Path(value).expanduser()
+        if not path.is_file():
+            continue
+        resolved = str(path.resolve())
+        if resolved not in files:
+            files[resolved] = file_fingerprint(path)
+    return files or None
+
+
 def component_fingerprint(component: Any) -> dict[str, Any] | None:
-    """What identifies a component's results: its class, ``describe()`` and config fields.
+    """What identifies a component's results: its class, ``describe()``, config fields and
+    checkpoint file contents.
 
     The config is included as well as ``describe()`` because a component may describe itself
     briefly (the base classes report only ``name``) while every config field can change what
-    it computes.
+    it computes; the checkpoint file because ``describe()`` names only its path.
     """
     if component is None:
         return None
@@ -99,11 +159,17 @@ def component_fingerprint(component: Any) -> dict[str, Any] | None:
     if isinstance(config_doc, dict):
         # The device a component runs on does not change what it computes.
         config_doc.pop("device", None)
-    return {
+    described = component.describe()
+    fingerprint = {
         "class": f"{cls.__module__}.{cls.__qualname__}",
-        "describe": component.describe(),
+        "describe": described,
         "config": config_doc,
     }
+    checkpoint = checkpoint_fingerprint(component, described)
+    if checkpoint is not None:
+        # Only where a file is named, so that weight-free components keep their old keys.
+        fingerprint["checkpoint_file"] = checkpoint
+    return fingerprint
 
 
 def _config_fields(config: PreprocessConfig, match: bool) -> dict[str, Any]:

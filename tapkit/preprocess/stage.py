@@ -46,21 +46,79 @@ log = logging.getLogger(__name__)
 Pair = tuple[int, int]
 
 
-def _progress(total: int, initial: int, desc: str, enabled: bool):
-    """A tqdm bar on stderr, off when not wanted or stderr is not a terminal."""
-    from tqdm.auto import tqdm
+#: Without a terminal, a progress line is logged each time this share of a stage is done ...
+PROGRESS_LOG_FRACTION = 0.1
+#: ... or when this many seconds have passed since the last line, whichever comes first.
+PROGRESS_LOG_SECONDS = 30.0
+_clock = time.monotonic  # the progress lines' clock (a module attribute so tests can move it)
 
-    disable = not enabled or not (hasattr(sys.stderr, "isatty") and sys.stderr.isatty())
-    return tqdm(
-        total=total,
-        initial=initial,
-        desc=desc,
-        unit="pair",
-        file=sys.stderr,
-        disable=disable,
-        dynamic_ncols=True,
-        leave=False,
-    )
+
+def _duration(seconds: float) -> str:
+    seconds = int(round(seconds))
+    if seconds >= 3600:
+        return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
+    if seconds >= 60:
+        return f"{seconds // 60}m{seconds % 60:02d}s"
+    return f"{seconds}s"
+
+
+class _Progress:
+    """A tqdm bar on stderr when it is a terminal; otherwise (a batch or SLURM job, stderr in
+    a file) an INFO line with done/total, rate and ETA every 10 % or 30 s, so that such jobs
+    still see how far a stage is. Nothing at all when ``enabled`` is False.
+    """
+
+    def __init__(self, total: int, initial: int, desc: str, enabled: bool) -> None:
+        from tqdm.auto import tqdm
+
+        terminal = hasattr(sys.stderr, "isatty") and sys.stderr.isatty()
+        self.bar = tqdm(
+            total=total,
+            initial=initial,
+            desc=desc,
+            unit="pair",
+            file=sys.stderr,
+            disable=not (enabled and terminal),
+            dynamic_ncols=True,
+            leave=False,
+        )
+        self.logging = enabled and not terminal
+        self.desc, self.total, self.initial, self.done = desc, total, initial, initial
+        self.started = self.last_time = _clock()
+        self.step = max(1, int(total * PROGRESS_LOG_FRACTION))
+        self.next_done = initial + self.step
+
+    def update(self, count: int) -> None:
+        self.bar.update(count)
+        self.done += count
+        if not self.logging:
+            return
+        now = _clock()
+        if self.done < self.total and (
+            self.done < self.next_done and now - self.last_time < PROGRESS_LOG_SECONDS
+        ):
+            return
+        self.next_done = self.done + self.step
+        self.last_time = now
+        elapsed = now - self.started
+        rate = (self.done - self.initial) / elapsed if elapsed > 0 else float("inf")
+        left = (self.total - self.done) / rate if rate > 0 else float("inf")
+        log.info(
+            "%s: %d/%d pairs (%.0f %%), %.1f pairs/s, elapsed %s, ETA %s",
+            self.desc,
+            self.done,
+            self.total,
+            100.0 * self.done / max(1, self.total),
+            rate,
+            _duration(elapsed),
+            _duration(left) if left != float("inf") else "unknown",
+        )
+
+    def __enter__(self) -> _Progress:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.bar.close()
 
 
 def _describe(component: Any) -> dict[str, Any]:
@@ -98,7 +156,8 @@ def preprocess(
         config: the preprocessing options.
         cache_root: the cache folder (one sub-folder per clip content,
             :mod:`tapkit.preprocess.cache`).
-        progress: show tqdm bars on stderr (only when it is a terminal).
+        progress: report progress: a tqdm bar per stage when stderr is a terminal, else an
+            INFO log line every 10 % or 30 s (done/total, rate, ETA); False for neither.
 
     Returns:
         The :class:`~tapkit.preprocess.supervision.Supervision`.
@@ -238,7 +297,8 @@ def _direct_stage(
     config: PreprocessConfig,
     progress: bool,
 ) -> tuple[int, float]:
-    """Compute the missing direct flows; returns (pairs computed, seconds in the supervisor)."""
+    """Compute the missing direct flows; returns (pair files written, seconds in the
+    supervisor)."""
     import torch
 
     units = schedule.unordered_direct()
@@ -250,10 +310,13 @@ def _direct_stage(
     total = 2 * len(units)
     if not todo:
         return 0, 0.0
+    # A run killed between the two files of a pair left one direction: both are computed
+    # again (the cycle check needs both) but the finished file is kept, not rewritten.
+    missing = sum(not _done(store.direct_path(a, b)) for i, j in todo for a, b in ((i, j), (j, i)))
     per_batch = max(1, int(config.batch_pairs) // 2)
     started = time.perf_counter()
     in_supervisor = 0.0
-    with _progress(total, total - 2 * len(todo), "flow", progress) as bar:
+    with _Progress(total, total - missing, "flow", progress) as bar:
         for start in range(0, len(todo), per_batch):
             batch = todo[start : start + per_batch]
             sources = [i for i, _ in batch] + [j for _, j in batch]
@@ -269,19 +332,21 @@ def _direct_stage(
                 forward, backward = flows[k], flows[k + len(batch)]
                 interval = abs(i - j)
                 for a, b, f_ab, f_ba in ((i, j, forward, backward), (j, i, backward, forward)):
+                    if _done(store.direct_path(a, b)):
+                        continue
                     valid, occluded = cycle_check(
                         f_ab, f_ba, interval, config, frames[a], frames[b]
                     )
                     store.write_direct(a, b, DirectFlow(f_ab, valid, occluded))
-            bar.update(2 * len(batch))
+                    bar.update(1)
     elapsed = time.perf_counter() - started
     log.info(
         "direct flow: %d pairs in %.1f s (%.1f ms per pair)",
-        2 * len(todo),
+        missing,
         elapsed,
-        1e3 * elapsed / max(1, 2 * len(todo)),
+        1e3 * elapsed / max(1, missing),
     )
-    return 2 * len(todo), in_supervisor
+    return missing, in_supervisor
 
 
 def _flow_to_numpy(out: Any, count: int, size: tuple[int, int]) -> np.ndarray:
@@ -355,7 +420,7 @@ def _chain_stage(
         return 0
     reader = _DirectReader(store, schedule.direct, size=2 * min(longest, 64) + 4)
     started = time.perf_counter()
-    with _progress(total, total - remaining, "chain", progress) as bar:
+    with _Progress(total, total - remaining, "chain", progress) as bar:
         for i, step, stop, _, missing in sweeps:
             if not missing:
                 continue
@@ -420,7 +485,7 @@ def _match_stage(
     flows = Supervision(store.root, None, None, {})
     started = time.perf_counter()
     dropped = kept = 0
-    with _progress(len(pairs), len(pairs) - len(todo), "match", progress) as bar:
+    with _Progress(len(pairs), len(pairs) - len(todo), "match", progress) as bar:
         for i, j in todo:
             matches = matcher(frames[i], frames[j])
             consistent = np.ones(len(matches), bool)
