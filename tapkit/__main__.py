@@ -7,17 +7,22 @@ Usage::
     python -m tapkit -m +method=surgmotion loss.mask.value=0,1     # a multirun
     python -m tapkit plugins                              # plugins, components, failures
 
-Errors in the user's input print one message (no traceback) and exit with status 2;
-``TAPKIT_DEBUG=1`` or ``debug=true`` shows the traceback.
+Errors in the user's input, configuration or environment (a :class:`~tapkit.errors.TapkitError`,
+a Hydra config error such as an unknown option, a full disk anywhere in the run) print one
+message (no traceback) and exit with status 2; ``TAPKIT_DEBUG=1`` or ``debug=true`` (or
+Hydra's ``HYDRA_FULL_ERROR=1``) shows the traceback.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import sys
+from pathlib import Path
+from typing import Any
 
-from tapkit.errors import TapkitError
+from tapkit.errors import DataError, TapkitError
 
 log = logging.getLogger("tapkit")
 
@@ -25,8 +30,49 @@ log = logging.getLogger("tapkit")
 EXIT_USER_ERROR = 2
 
 
+#: OSError numbers that mean "no room left" (ENOSPC, EDQUOT, EFBIG).
+DISK_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC), errno.EFBIG}
+
+
 def _debug_requested(argv: list[str]) -> bool:
-    return os.environ.get("TAPKIT_DEBUG", "") not in ("", "0") or "debug=true" in argv
+    return (os.environ.get("TAPKIT_DEBUG", "") not in ("", "0") or "debug=true" in argv
+            or os.environ.get("HYDRA_FULL_ERROR", "") not in ("", "0"))
+
+
+def user_error(exc: BaseException) -> TapkitError | None:
+    """The one-message error to report for ``exc``, or None for a bug (whose traceback shows).
+
+    A :class:`TapkitError` is itself; an OSError saying the disk is full, wherever in the run
+    it was raised (a library's own write included), is the :class:`DataError` tapkit's atomic
+    writes give.
+    """
+    if isinstance(exc, TapkitError):
+        return exc
+    if isinstance(exc, OSError) and exc.errno in DISK_FULL:
+        if exc.filename:
+            from tapkit.data.atomic import _write_error
+
+            return _write_error(Path(os.fsdecode(exc.filename)), exc)
+        return DataError(
+            f"could not write a file: {exc.strerror or exc} (the disk may be full)",
+            hint="free space on the disk holding the run dir and the cache (cache_dir=...), or "
+            "write the run elsewhere (hydra.run.dir=...)",
+        )
+    return None
+
+
+def _hydra_config_error(exc: BaseException) -> str | None:
+    """The message of a Hydra composition or override error (unknown option, group or value),
+    as Hydra prints it; None for any other exception."""
+    from hydra.errors import CompactHydraException
+    from omegaconf.errors import OmegaConfBaseException
+
+    if not isinstance(exc, CompactHydraException):
+        return None
+    message = str(exc)
+    if isinstance(exc.__cause__, OmegaConfBaseException):
+        message += f"\n{exc.__cause__}"
+    return message
 
 
 def list_plugins(stream=sys.stdout) -> int:
@@ -80,10 +126,16 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         _check_method_chosen(argv)
         return _run_hydra(argv)
-    except TapkitError as error:
+    except Exception as error:
+        # What Hydra raises before or around the job (a config error, a full disk while it
+        # saves <run dir>/.hydra/) arrives here: _run_hydra makes Hydra re-raise.
         if debug:
             raise
-        print(f"tapkit: error: {error}", file=sys.stderr)
+        user = user_error(error)
+        message = str(user) if user is not None else _hydra_config_error(error)
+        if message is None:
+            raise
+        print(f"tapkit: error: {message}", file=sys.stderr)
         return EXIT_USER_ERROR
 
 
@@ -94,38 +146,64 @@ def _run_hydra(argv: list[str]) -> int:
     from tapkit.config import conf_dir, register_configs
     from tapkit.plugins import get_host
 
-    host = get_host()
+    host = get_host()  # logs each plugin that fails to load (once)
     register_configs(host)
-    for failure in host.failures:
-        log.warning("plugin %s failed to load: %s", failure.name, failure.error)
     paths = host.searchpaths()
     if paths:
         argv.append(f"hydra.searchpath=[{','.join(paths)}]")
 
     status = {"code": 0}
+    debug = _debug_requested(argv)  # before HYDRA_FULL_ERROR is set below
 
     @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="config")
     def task(cfg: DictConfig) -> float | None:
+        from tapkit.components.device import check_devices
         from tapkit.pipeline import run_pipeline
 
         try:
+            check_devices(cfg)  # before the clip is read or preprocessed
             result = run_pipeline(cfg, host)
-        except TapkitError as error:
-            if cfg.get("debug", False) or _debug_requested([]):
+        except Exception as error:
+            user = user_error(error)
+            if user is None or debug or cfg.get("debug", False):
                 raise
-            log.error("%s", error)
+            log.error("%s", user)
             status["code"] = EXIT_USER_ERROR
             # In a multirun the other jobs go on; a single run stops with the status.
             return None
         return result
 
-    saved = sys.argv
-    sys.argv = [saved[0] if saved else "tapkit", *argv]
+    import hydra.core.utils as hydra_utils
+
+    saved_argv, saved_full_error = sys.argv, os.environ.get("HYDRA_FULL_ERROR")
+    saved_save_config = getattr(hydra_utils, "_save_config", None)  # Hydra 1.3's helper
+    sys.argv = [saved_argv[0] if saved_argv else "tapkit", *argv]
+    # Hydra would print its own trimmed traceback and exit 1; let main() report instead.
+    os.environ["HYDRA_FULL_ERROR"] = "1"
+    if saved_save_config is not None:
+        hydra_utils._save_config = _save_config_atomically
     try:
         task()
     finally:
-        sys.argv = saved
+        sys.argv = saved_argv
+        if saved_save_config is not None:
+            hydra_utils._save_config = saved_save_config
+        if saved_full_error is None:
+            os.environ.pop("HYDRA_FULL_ERROR", None)
+        else:
+            os.environ["HYDRA_FULL_ERROR"] = saved_full_error
     return status["code"]
+
+
+def _save_config_atomically(cfg: Any, filename: str, output_dir: Path) -> None:
+    """Hydra's ``_save_config`` (``<run dir>/.hydra/{config,hydra,overrides}.yaml``), written
+    through a temporary file: a full disk leaves no empty or half-written file behind, and is
+    one clear :class:`DataError`."""
+    from omegaconf import OmegaConf
+
+    from tapkit.data.atomic import atomic_write_text
+
+    atomic_write_text(Path(output_dir) / filename, OmegaConf.to_yaml(cfg))
 
 
 if __name__ == "__main__":

@@ -138,6 +138,7 @@ def create_host(
             bad = exc.plugin
             name = manager.get_name(bad) or str(bad)
             manager.unregister(bad)
+            log.warning("tapkit plugin %r failed to load: %s", name, exc)
             host.plugins = [p for p in host.plugins if p.name != name]
             host.failures.append(PluginFailure(name, name, "hook", _describe(exc)))
 

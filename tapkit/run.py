@@ -57,11 +57,14 @@ class ComponentRecord:
         self.ran[kind] = dict(info)
 
     def substitutions(self) -> list[str]:
-        return [
-            f"{kind}={info['name']} ran instead of {kind}={info['requested']}: {info['reason']}"
-            for kind, info in self.ran.items()
-            if "requested" in info
-        ]
+        lines = []
+        for kind, info in self.ran.items():
+            if "requested" in info:
+                asked = f"{kind}={info['requested']}"
+                # The reason usually starts with "<kind>=<requested>:" already.
+                reason = str(info["reason"]).removeprefix(f"{asked}: ")
+                lines.append(f"{kind}={info['name']} ran instead of {asked}: {reason}")
+        return lines
 
 
 @dataclass
@@ -93,9 +96,11 @@ class RunContext:
     def build(self, kind: str, **kwargs: Any) -> Any:
         """Build the ``kind`` component the config names (``None`` for a ``none`` option).
 
-        Weighted components whose checkpoint is missing are replaced by their ``fallback``
-        (logged as a warning and recorded); without a fallback the missing-weights error
-        stops the run. Flow, matcher and mask components are built once and reused.
+        A weighted component whose ``checkpoint: auto`` file is missing is replaced by its
+        ``fallback`` (a warning with the download hint, and a record with ``requested`` and
+        ``reason`` in metrics.json); with ``fallback: null``, or for a path the user gave, the
+        missing-weights error stops the run. Weight-free supervisors are recorded with
+        ``checkpoint: "none"``. Flow, matcher and mask components are built once and reused.
         """
         from tapkit.components.weights import MissingWeights
 
@@ -113,23 +118,34 @@ class RunContext:
             extra.setdefault("device", self.device if device in (None, "auto") else device)
         try:
             component = self.registry.build(kind, config, **extra)
-            info = component.describe() if component is not None else {"name": config.name}
+            info = self._describe(kind, component, config.name)
         except MissingWeights as missing:
             name = self._first_available_fallback(kind, missing.fallback)
             if name is None:
                 raise
+            # The message already starts with "<kind>=<name>:".
             log.warning(
-                "%s=%s: %s -- running %s=%s instead (set %s.fallback=null to make this an error)",
-                kind, config.name, missing.message, kind, name, kind,
+                "%s -- running %s=%s instead (set %s.fallback=null to make this an error)"
+                "\n  hint: %s", missing.message, kind, name, kind, missing.hint,
             )
             fallback = self.registry.config_of(kind, {"name": name})
             component = self.registry.build(kind, fallback, **extra)
-            info = component.describe() if component is not None else {"name": fallback.name}
+            info = self._describe(kind, component, fallback.name)
             info.update(requested=config.name, reason=missing.message)
         self.components.record(kind, info)
         if kind in ("flow", "matcher", "mask"):
             self._built[kind] = component
         return component
+
+    @staticmethod
+    def _describe(kind: str, component: Any, name: str) -> dict[str, Any]:
+        """The component's ``describe()``; a ``none`` supervisor has no checkpoint either."""
+        if component is not None:
+            return dict(component.describe())
+        info: dict[str, Any] = {"name": name}
+        if kind in ("flow", "matcher", "mask"):
+            info["checkpoint"] = "none"
+        return info
 
     def _first_available_fallback(self, kind: str, fallback: str | None) -> str | None:
         """The first usable name of a comma-separated fallback list ("files,color"): mask
@@ -151,7 +167,9 @@ class RunContext:
         rest = OmegaConf.create({k: v for k, v in node.items() if k != "_target_"})
         log.warning("%s: building custom target %s (allow_custom_targets=true)", kind, target)
         component = resolve_target(target)(rest, **kwargs)
-        self.components.record(kind, {"name": str(node.get("name", target)), "target": target})
+        # The node's name is the option it was composed from (flow: dis), not what ran.
+        info = dict(component.describe()) if hasattr(component, "describe") else {"name": target}
+        self.components.record(kind, {**info, "target": target})
         if kind in ("flow", "matcher", "mask"):
             self._built[kind] = component
         return component

@@ -130,6 +130,7 @@ class DISFlow(_OpenCVFlow):
             "finest_scale": self.config.finest_scale,
             "variational_iterations": self.config.variational_iterations,
             "use_spatial_propagation": self.config.use_spatial_propagation,
+            "checkpoint": "none",  # weight-free
         }
 
 
@@ -175,4 +176,5 @@ class FarnebackFlow(_OpenCVFlow):
             "iterations": c.iterations,
             "poly_n": c.poly_n,
             "poly_sigma": c.poly_sigma,
+            "checkpoint": "none",  # weight-free
         }

@@ -189,4 +189,5 @@ class ColorMasks(MaskProvider):
             "border_connected": c.border_connected,
             "fill_holes": c.fill_holes,
             "work_width": c.work_width,
+            "checkpoint": "none",  # weight-free
         }

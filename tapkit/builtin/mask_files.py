@@ -146,7 +146,8 @@ class FileMasks(MaskProvider):
         )
 
     def describe(self) -> dict[str, Any]:
-        info: dict[str, Any] = {"name": self.config.name, "threshold": self.config.threshold}
+        info: dict[str, Any] = {"name": self.config.name, "threshold": self.config.threshold,
+                                "checkpoint": "none"}
         if self.config.path is not None:
             folder = Path(self.config.path).expanduser()
             info["path"] = str(folder)

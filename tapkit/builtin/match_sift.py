@@ -164,4 +164,5 @@ class SIFTMatcher(Matcher):
             "neighbours": c.neighbours,
             "consistency_px": c.consistency_px,
             "contrast_threshold": c.contrast_threshold,
+            "checkpoint": "none",  # weight-free
         }

@@ -69,9 +69,13 @@ def configs_of(cfg: DictConfig) -> tuple[TrainConfig, LossConfig, RenderConfig]:
 
 
 def fingerprint(cfg: DictConfig, train: TrainConfig, loss: LossConfig, render: RenderConfig,
-                num_frames: int, height: int, width: int) -> str:
+                num_frames: int, height: int, width: int, clip_hash: str | None = None) -> str:
     """A hash of everything a checkpoint's training depends on (not the options that only
-    affect logging, checkpoint frequency, resuming or inference)."""
+    affect logging, checkpoint frequency, resuming or inference).
+
+    ``clip_hash`` (:func:`clip_content_hash`) stands for the clip's content: frames replaced
+    in the same folder, at the same size, make another fingerprint, so a checkpoint trained on
+    the old frames is refused rather than resumed."""
     train_part = {k: v for k, v in asdict(train).items()
                   if k not in ("checkpoint_every", "log_every", "resume", "resume_from",
                                "num_workers", "preload_max_mb", "lazy_cache_pairs")}
@@ -84,9 +88,46 @@ def fingerprint(cfg: DictConfig, train: TrainConfig, loss: LossConfig, render: R
         "flow": _plain(cfg.get("flow")), "matcher": _plain(cfg.get("matcher")),
         "mask": _plain(cfg.get("mask")), "preprocess": _plain(cfg.get("preprocess")),
         "clip": [num_frames, height, width],
+        "clip_content": clip_hash,
     }
     text = json.dumps(parts, sort_keys=True, default=str)
     return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def clip_content_hash(supervision: Any, clip: Any) -> str:
+    """The frames' hash of the preprocessing cache key (the frames the supervision was computed
+    from and training samples) and the hash of the clip's own masks."""
+    from tapkit.preprocess.cache import array_hash
+
+    key = (getattr(supervision, "manifest", None) or {}).get("key") or {}
+    frames = key.get("frames") or array_hash(np.asarray(clip.frames))
+    return f"{frames}/{array_hash(None if clip.masks is None else np.asarray(clip.masks))}"
+
+
+def atomic_checkpoint_io() -> Any:
+    """A Lightning ``TorchCheckpointIO`` that never leaves a half-written checkpoint.
+
+    Lightning's own save writes through an fsspec transaction: a temporary file in the system
+    temp folder, then ``shutil.move``, a copy when that folder is on another file system (so
+    a kill mid-copy truncates ``last.ckpt``). This one writes a temporary file next to the
+    checkpoint and renames it into place (:func:`tapkit.data.atomic.atomic_open`); a failed
+    save leaves the previous checkpoint as it was, and a full disk is a clear DataError.
+    """
+    import torch
+    from lightning.pytorch.plugins.io import TorchCheckpointIO
+
+    from tapkit.data.atomic import atomic_open
+
+    class AtomicCheckpointIO(TorchCheckpointIO):
+        def save_checkpoint(self, checkpoint: dict[str, Any], path: Any,
+                            storage_options: Any = None) -> None:
+            if storage_options is not None or "://" in str(path):  # remote: Lightning's way
+                return super().save_checkpoint(checkpoint, path, storage_options)
+            with atomic_open(path, "wb") as handle:
+                torch.save(checkpoint, handle)
+            return None
+
+    return AtomicCheckpointIO()
 
 
 def _plain(node: Any) -> Any:
@@ -100,7 +141,14 @@ def trainer_options(cfg: DictConfig, device: str, train: TrainConfig) -> dict[st
 
     Without a ``trainer`` node (or with ``accelerator: auto``) the run's resolved device
     decides. ``precision`` defaults to ``train.precision``.
+
+    Raises:
+        ConfigError: an option Lightning's Trainer is not given by tapkit.
+        DeviceError: GPUs asked for that this machine does not have (the command line checks
+            this before preprocessing, :func:`~tapkit.components.device.check_devices`).
     """
+    from tapkit.components.device import check_trainer
+
     node = _plain(cfg.get("trainer")) or {}
     unknown = sorted(set(node) - set(TRAINER_KEYS))
     if unknown:
@@ -108,6 +156,7 @@ def trainer_options(cfg: DictConfig, device: str, train: TrainConfig) -> dict[st
             f"trainer has no option(s) {', '.join(unknown)}",
             hint=f"the trainer options are: {', '.join(TRAINER_KEYS)}",
         )
+    check_trainer(node)
     options = {"accelerator": "auto", "devices": 1, "strategy": "auto", "num_nodes": 1,
                "precision": train.precision}
     options.update({k: v for k, v in node.items() if v is not None})
@@ -136,21 +185,24 @@ def find_resume_checkpoint(run_dir: Path, train: TrainConfig) -> Path | None:
 
 
 def check_checkpoint(path: Path, expected: str) -> None:
-    """Refuse a checkpoint made with a different configuration (weights-only load)."""
+    """Refuse a checkpoint made with a different configuration or clip (weights-only load)."""
     import torch
+
+    from tapkit.components.weights import unreadable_reason
 
     try:
         checkpoint = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as error:  # truncated by hand, another program's file, ...
         raise ConfigError(
-            f"cannot read the checkpoint {path} to resume from: {error}",
+            f"cannot read the checkpoint {path} to resume from: {unreadable_reason(error)}",
             hint="delete it to start afresh, or set train.resume=false",
         ) from None
-    found = checkpoint.get("tapkit", {}).get("fingerprint")
+    found = checkpoint.get("tapkit", {}).get("fingerprint") if isinstance(
+        checkpoint, dict) else None
     if found != expected:
         raise ConfigError(
-            f"{path} was made with a different configuration (fingerprint {found}, this run "
-            f"{expected}): cannot resume from it",
+            f"{path} was made with a different configuration or from other frames "
+            f"(fingerprint {found}, this run {expected}): cannot resume from it",
             hint="use a new run dir (hydra.run.dir=...), delete the checkpoints folder, or set "
             "train.resume=false",
         )
@@ -277,7 +329,8 @@ class TTOTracker(Tracker):
         rigidity = context.build("rigidity")
         frames = context.clip.frames
         stamp = fingerprint(context.cfg, train, loss, render, num_frames,
-                            int(supervision.height), int(supervision.width))
+                            int(supervision.height), int(supervision.width),
+                            clip_hash=clip_content_hash(supervision, context.clip))
         with context.timer.stage("train_setup"):
             sampler = PairSampler(supervision, frames, train, loss)
         datamodule = PairDataModule(sampler, num_workers=train.num_workers)
@@ -296,6 +349,7 @@ class TTOTracker(Tracker):
             max_epochs=-1,
             logger=self._loggers(run_dir),
             callbacks=[self._checkpointing(run_dir, train), *self.callbacks],
+            plugins=[atomic_checkpoint_io()],
             log_every_n_steps=max(1, int(train.log_every)),
             enable_progress_bar=bool(context.cfg.get("progress", True)),
             enable_model_summary=False,

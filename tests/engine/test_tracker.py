@@ -148,3 +148,80 @@ def test_layered_lift_labels_queries_by_the_masks():
                                                  render) is None
     with pytest.raises(ConfigError, match="layered_lift"):
         tracker._query_layers(queries, type("S", (), {"masks": None})(), LossConfig(), render)
+
+
+class _SeeCheckpointIO(L.Callback):
+    """Records the class of the CheckpointIO the Trainer saves through."""
+
+    def __init__(self) -> None:
+        self.names: list[str] = []
+
+    def on_train_start(self, trainer, module):
+        self.names.append(type(trainer.strategy.checkpoint_io).__name__)
+
+
+def test_resume_refuses_a_checkpoint_trained_on_other_frames(make_context, tiny_scene,
+                                                             tmp_path):
+    """Frames replaced in place (same count and size) are another clip: the checkpoint of the
+    old frames is refused like one of another configuration (docs/robustness.md)."""
+    import dataclasses
+
+    run_dir = tmp_path / "run"
+    seen = _SeeCheckpointIO()
+    with pytest.raises(_Killed):
+        _track(make_context(run_dir), tiny_scene, callbacks=[_KillAt(6), seen])
+    assert seen.names == ["AtomicCheckpointIO"]
+    assert (run_dir / "checkpoints" / "last.ckpt").is_file()
+
+    context = make_context(run_dir)
+    frames = context.clip.frames.copy()
+    frames[..., 0] = 255 - frames[..., 0]
+    context = dataclasses.replace(context, clip=dataclasses.replace(context.clip, frames=frames))
+    with pytest.raises(ConfigError, match="different configuration or from other frames"):
+        _track(context, tiny_scene)
+
+
+class TestAtomicCheckpointIO:
+    def test_a_save_failing_midway_keeps_the_previous_checkpoint(self, tmp_path, monkeypatch):
+        import errno
+
+        import torch
+
+        from tapkit.engine.tracker import atomic_checkpoint_io
+        from tapkit.errors import DataError
+
+        io = atomic_checkpoint_io()
+        path = tmp_path / "checkpoints" / "last.ckpt"
+        io.save_checkpoint({"step": 5}, path)
+
+        def disk_fills_halfway(obj, handle, *args, **kwargs):
+            handle.write(b"PK\x03\x04" + bytes(4096))  # the first part of a zip checkpoint
+            raise OSError(errno.ENOSPC, "No space left on device")
+
+        monkeypatch.setattr(torch, "save", disk_fills_halfway)
+        with pytest.raises(DataError, match="last.ckpt.*disk may be full"):
+            io.save_checkpoint({"step": 10}, path)
+        monkeypatch.undo()
+        assert torch.load(path, weights_only=True) == {"step": 5}
+        assert [p.name for p in path.parent.iterdir()] == ["last.ckpt"]  # no partial file
+
+    def test_the_temporary_file_is_renamed_from_the_checkpoint_folder(self, tmp_path,
+                                                                     monkeypatch):
+        import os
+
+        import torch
+
+        from tapkit.engine.tracker import atomic_checkpoint_io
+
+        renames = []
+        real_replace = os.replace
+
+        def replace(src, dst):
+            renames.append((os.path.dirname(src), os.fspath(dst)))
+            real_replace(src, dst)
+
+        monkeypatch.setattr(os, "replace", replace)
+        path = tmp_path / "checkpoints" / "last.ckpt"
+        atomic_checkpoint_io().save_checkpoint({"step": 1}, path)
+        assert renames == [(str(path.parent), str(path))]
+        assert torch.load(path, weights_only=True) == {"step": 1}

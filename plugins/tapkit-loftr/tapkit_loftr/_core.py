@@ -30,7 +30,7 @@ from kornia.feature.loftr.loftr import urls as KORNIA_URLS
 
 from tapkit.components.device import resolve_device as shared_resolve_device
 from tapkit.components.matcher import Matcher
-from tapkit.components.weights import find_checkpoint, torch_hub_checkpoint
+from tapkit.components.weights import find_checkpoint, load_checkpoint, torch_hub_checkpoint
 from tapkit.errors import ConfigError, WeightsError
 from tapkit.types import Matches
 from tapkit_loftr.config import LoFTRConfig
@@ -111,13 +111,7 @@ def load_loftr_state_dict(model: LoFTR, path: Path) -> None:
         WeightsError: the file cannot be read or does not fit the model.
     """
     hint = "give kornia's loftr_<variant>.ckpt, zju3dv's outdoor_ds.ckpt or a LoFTR state dict"
-    try:
-        checkpoint = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise WeightsError(
-            f"matcher=loftr: cannot read the checkpoint {path}: {type(exc).__name__}: {exc}",
-            hint=hint,
-        ) from exc
+    checkpoint = load_checkpoint(path, component="matcher=loftr", hint=hint)
     state_dict = checkpoint
     if isinstance(checkpoint, Mapping) and isinstance(checkpoint.get("state_dict"), Mapping):
         state_dict = checkpoint["state_dict"]  # as kornia's pretrained loading does

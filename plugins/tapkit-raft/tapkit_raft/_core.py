@@ -27,7 +27,7 @@ from torchvision.models.optical_flow import (
 
 from tapkit.components.device import resolve_device as shared_resolve_device
 from tapkit.components.flow import FlowSupervisor
-from tapkit.components.weights import find_checkpoint, torch_hub_checkpoint
+from tapkit.components.weights import find_checkpoint, load_checkpoint, torch_hub_checkpoint
 from tapkit.errors import ConfigError, WeightsError
 from tapkit_raft.config import RAFTConfig
 
@@ -153,13 +153,10 @@ def load_raft_state_dict(model: torch.nn.Module, path: Path, config: RAFTConfig)
     Raises:
         WeightsError: the file cannot be read, or does not fit ``raft_<model>``.
     """
-    try:
-        state_dict = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise WeightsError(
-            f"flow=raft: cannot read the checkpoint {path}: {type(exc).__name__}: {exc}",
-            hint="give a torchvision RAFT state dict (.pth) or princeton-vl's raft-things.pth",
-        ) from exc
+    state_dict = load_checkpoint(
+        path, component="flow=raft",
+        hint="give a torchvision RAFT state dict (.pth) or princeton-vl's raft-things.pth",
+    )
     if isinstance(state_dict, Mapping):
         for wrapper in ("state_dict", "model"):
             if isinstance(state_dict.get(wrapper), Mapping):

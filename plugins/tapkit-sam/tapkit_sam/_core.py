@@ -38,7 +38,7 @@ from segment_anything.utils.transforms import ResizeLongestSide
 
 from tapkit.components.device import resolve_device as shared_resolve_device
 from tapkit.components.mask import MaskProvider
-from tapkit.components.weights import find_checkpoint, torch_hub_dir
+from tapkit.components.weights import find_checkpoint, load_checkpoint, torch_hub_dir
 from tapkit.errors import ConfigError, DataError, WeightsError
 from tapkit.types import Clip
 from tapkit_sam.carry import CarryOptions, CarryResult, boxes_from_mask, carry_boxes
@@ -217,12 +217,7 @@ def load_sam_state_dict(model: Sam, path: Path, config: SAMConfig) -> None:
         f"{SAM_FILES[config.model_type]}) or MedSAM's {MEDSAM_FILE}; set mask.model_type to "
         "the checkpoint's encoder"
     )
-    try:
-        state_dict = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise WeightsError(
-            f"mask=sam: cannot read the checkpoint {path}: {type(exc).__name__}: {exc}", hint=hint
-        ) from exc
+    state_dict = load_checkpoint(path, component="mask=sam", hint=hint)
     if isinstance(state_dict, Mapping):
         for wrapper in ("model", "state_dict"):
             if isinstance(state_dict.get(wrapper), Mapping):
