@@ -116,7 +116,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     )
     parser.add_argument("--root", help="surgicalmotion: the dataset root (data/ and Anotation/)")
     parser.add_argument("--sequences", help="surgicalmotion: only these sequences (default all)")
-    parser.add_argument("--path", help="tapvid: the TAP-Vid .pkl file")
+    parser.add_argument("--path", help="tapvid: the TAP-Vid .pkl (or .npz) file")
     parser.add_argument("--videos", help="tapvid: only these videos (default all)")
     parser.add_argument(
         "--preset", help="preset for every run (e.g. fast, paper); default: the config's"
@@ -177,7 +177,7 @@ def suite_cases(args: argparse.Namespace) -> list[Case]:
             raise TapkitError("--suite surgicalmotion needs --root DIR (the dataset root)")
         return surgicalmotion_cases(args.root, _split_list(args.sequences) or None)
     if not args.path:
-        raise TapkitError("--suite tapvid needs --path FILE.pkl")
+        raise TapkitError("--suite tapvid needs --path FILE.pkl (or FILE.npz)")
     return tapvid_cases(args.path, _split_list(args.videos) or None)
 
 

@@ -78,10 +78,11 @@ class VideoDataConfig(DataConfig):
 
 @dataclass
 class TapVidDataConfig(DataConfig):
-    """One video of a TAP-Vid pkl (DAVIS, Kinetics, RGB-Stacking)."""
+    """One video of a TAP-Vid file (DAVIS, Kinetics, RGB-Stacking): the official .pkl or its
+    pickle-free .npz form (docs/formats.md)."""
 
     kind: str = "tapvid"
-    path: str = MISSING  # the .pkl file, e.g. tapvid_davis.pkl
+    path: str = MISSING  # the .pkl (or .npz) file, e.g. tapvid_davis.pkl
     video: Any = None  # a video name or index in the file; null: the first
     query_mode: str = "first"  # "first" (one query per track) or "strided" (every query_stride)
     query_stride: int = 5  # spacing of the query frames in "strided" mode
