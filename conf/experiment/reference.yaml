@@ -38,8 +38,14 @@ loss:
   depth_range: 10.0
   scene_flow: 20.0
   sphere: 0.0
+  layers:                     # no tool layer prior
+    value: 0.0
+    start: 0.0
+    end: 0.0
+  layered_correspondence: false  # every point from its whole ray
 tracker:
   mask_occlusion: "off"       # occlusion from depth order only
+  layered_lift: false         # queries lifted from the whole ray
 rigidity:
   differentiable: false       # computed on detached values: no gradient (7.1)
   form: reference             # |abs(d_a) - abs(d_b)|, a common-translation prior (3.4)

@@ -9,7 +9,8 @@
 #   python -m tapkit +method=surgmotion +experiment=reference              (the released code)
 # tapkit's defaults depart from the released code where it is broken (docs/methods.md):
 # the distance-field mask loss, a differentiable true ARAP, AND flow validity, schedules that
-# switch the tool terms on early enough for short runs, and more points on the tools. (The
+# switch the tool terms on early enough for short runs, more points on the tools, and tool and
+# tissue depth layers. (The
 # differentiable distance-preserving ARAP is rigidity=kmeans_arap's default.)
 defaults:
   - override /tracker: tto
@@ -38,10 +39,20 @@ loss:
   match_fraction: 0.25  # 64 of 256 points per pair are matches, as the reference
   mask_loss: distance
   flow_validity: and
+  # Tools and tissue in depth layers of their own (docs/methods.md "Tool and tissue layers"):
+  # tools in front of the middle of the depth range, tissue behind it, and each training
+  # point moving with its own layer, so the tool terms do not drag the tissue.
+  layers:
+    value: 1.0
+    start: 0.02
+    end: 0.1
+  layered_correspondence: true
 tracker:
   # Instruments are in front of the tissue: tissue predicted on a tool is hidden by it
   # (tapkit.engine.occlusion; the reference has only the depth-order test).
   mask_occlusion: tissue
+  # Each query lifted from its own layer (on a tool mask in its frame: the tool layer).
+  layered_lift: true
 train:
   tool_point_share: 0.25      # a quarter of each pair's flow points on the tools
   tool_flow_max_interval: 2   # flow on instruments is wrong further apart (docs/methods.md)

@@ -50,9 +50,10 @@ def forward_pairs(
         stratified: jitter the depths (training); False gives the nominal depths.
         generator: random generator of the jitter, on the batch's device (None: global RNG).
         layer: optional int [B, N], each point's depth layer for the correspondence (1 tool,
-            -1 tissue, 0 the whole ray; :func:`~tapkit.engine.render.restrict_to_layer`):
-            a tissue point's flow then trains the tissue layer's motion, not the tool's
-            that its ray may cross. The colour is still rendered from the whole ray.
+            -1 tissue, 0 the whole ray): the ray's weights on that layer, rescaled to the
+            ray's total (:func:`~tapkit.engine.render.restrict_to_layer`), so a tissue
+            point's flow trains the tissue layer's motion, not the tool's that its ray may
+            cross. The colour is still rendered from the whole ray.
         layer_split: the depth between the layers (needed with ``layer``).
 
     Returns:
@@ -99,7 +100,9 @@ def forward_pairs(
     if layer is not None:
         if layer_split is None:
             raise ValueError("forward_pairs: layer needs layer_split")
-        corr = R.restrict_to_layer(weights, depths.to(weights.dtype), layer, layer_split)
+        # The ray's weights on the point's own layer, rescaled to the ray's total. (Not the
+        # layer rendered on its own, as inference does: measured this way, docs/methods.md.)
+        corr = R.restrict_to_layer(weights, R.layer_samples(depths, layer, layer_split))
     x_j = R.composite(corr, samples_j, renormalize=render.renormalize)
     x_i = R.composite(corr, samples_i, renormalize=render.renormalize)
     xy_j, _ = R.project(x_j, height, width)

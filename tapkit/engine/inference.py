@@ -37,8 +37,13 @@ def occlusion_epsilon(render: RenderConfig) -> float:
     return float(eps)
 
 
-def _weights(model: DeformationModel, canonical: torch.Tensor, render: RenderConfig):
+def _weights(model: DeformationModel, canonical: torch.Tensor, render: RenderConfig,
+             keep: torch.Tensor | None = None):
+    """Compositing weights of the rays of ``canonical`` [..., K, 3]; with ``keep`` (bool
+    [..., K]) the density outside it is 0, so the kept samples are rendered on their own."""
     _, sigma = model.canonical_field(canonical)
+    if keep is not None:
+        sigma = torch.where(keep, sigma, 0.0)
     return R.render_weights(
         sigma, render.alpha_uses_interval, render.samples_per_ray, render.min_depth,
         render.max_depth,
@@ -90,9 +95,11 @@ def track_points(
             ``layer_split``), 0 from the whole ray. With the tool layer prior
             (``loss.layers``) a tissue pixel's ray can still hold tool density in front (the
             canonical volume is shared by all frames); lifting it from there makes it move
-            with the instrument. Within its layer the point is the max-weight sample (or the
-            layer's samples composited), even where the layer's weight is small: the
-            deformation of that layer at that pixel is still the right motion.
+            with the instrument. The layer is rendered on its own (densities of the other
+            layer set to 0) and the point is its max-weight sample (or its samples
+            composited). The occlusion score then counts only the point's own layer in front
+            of it: tissue under an instrument is left to the masks
+            (``tracker.mask_occlusion``), tool behind tool to the depth order.
         layer_split: the depth between the layers (needed with ``query_layer``).
 
     Returns:
@@ -123,11 +130,15 @@ def track_points(
         n = xy_q.shape[0]
         samples_q = R.lift(xy_q, depths.expand(n, k), height, width)  # [n, K, 3]
         canonical = model.to_canonical(samples_q, t_q)
-        weights_q = _weights(model, canonical, render)  # [n, K]
-        if query_layer is not None:
-            weights_q = R.restrict_to_layer(
-                weights_q, depths, query_layer[start : start + batch_size], layer_split
-            )
+        layer = None if query_layer is None else query_layer[start : start + batch_size]
+        if layer is None:
+            weights_q = _weights(model, canonical, render)  # [n, K]
+        else:
+            # The query's own layer rendered on its own, carrying the whole ray's weight.
+            keep_q = R.layer_samples(depths, layer, layer_split)  # [n, K]
+            total = _weights(model, canonical, render).sum(dim=-1, keepdim=True)
+            weights_q = R.restrict_to_layer(_weights(model, canonical, render, keep_q), keep_q,
+                                            total)
         if max_loc:
             best = weights_q.argmax(dim=-1)
             source = canonical.gather(1, best[:, None, None].expand(n, 1, 3))[:, 0]  # [n, 3]
@@ -154,7 +165,11 @@ def track_points(
             ray_j = R.lift(xy_j, depths.expand(f, n, k), height, width).reshape(f, n * k, 3)
             # Composite along each point's own K samples: the [f, n*K] row holds n rays.
             canonical_j = model.to_canonical(ray_j, frames).reshape(f, n, k, 3)
-            weights_j = _weights(model, canonical_j, render)  # [f, n, K]
+            # With layers, only the point's own layer can hide it (a tissue point under a tool
+            # is for the masks to hide: tracker.mask_occlusion).
+            keep_j = None if layer is None else R.layer_samples(depths, layer, layer_split)
+            weights_j = _weights(model, canonical_j, render,
+                                 None if keep_j is None else keep_j.expand(f, n, k))  # [f, n, K]
             in_front = depths < (z_j[..., None] - eps)
             score = (weights_j * in_front).sum(dim=-1)  # [f, n]
 

@@ -246,30 +246,42 @@ def render_weights(
     return compositing_weights(density_to_alpha(sigma, deltas))
 
 
-def restrict_to_layer(
-    weights: torch.Tensor, depths: torch.Tensor, layer: torch.Tensor, split: float
-) -> torch.Tensor:
-    """Compositing weights kept only on each ray's own depth layer (tapkit's tool layers).
+def layer_samples(depths: torch.Tensor, layer: torch.Tensor, split: float) -> torch.Tensor:
+    """bool [..., K]: the samples of each ray's own depth layer (tapkit's tool layers).
 
     A ray labelled 1 (a tool point) keeps its samples at depth <= ``split``, one labelled -1
-    (tissue) those at depth >= ``split``, one labelled 0 all of them. The kept weights are
-    rescaled to the ray's total weight, so the layer carries the whole ray's share. A layer
-    whose weights are all ~0 gets a tiny uniform weight first (1e-6 per sample): its samples
-    still move with that layer's deformation, and compositing stays finite.
+    (tissue) those at depth >= ``split``, one labelled 0 all of them.
 
     Args:
-        weights: float [..., K] compositing weights.
         depths: float [..., K] (or broadcastable, e.g. [K]) sample depths.
         layer: int [...] per ray: 1 tool, -1 tissue, 0 unrestricted.
         split: the depth between the layers.
+    """
+    layer = layer[..., None]
+    return torch.where(layer == 1, depths <= split,
+                       torch.where(layer == -1, depths >= split, torch.ones_like(depths > 0)))
+
+
+def restrict_to_layer(
+    weights: torch.Tensor, keep: torch.Tensor, total: torch.Tensor | None = None
+) -> torch.Tensor:
+    """Compositing weights of a ray's own layer, rescaled to carry the whole ray's share.
+
+    ``weights`` are best those of the layer rendered on its own (densities outside ``keep``
+    set to 0 before compositing, so a surface of the other layer in front does not hide it).
+    The kept weights get a tiny uniform 1e-6 first, so that a layer without any density still
+    has a well-defined max-weight sample (its highest-weight one, else its first) and a finite
+    composite; then they are rescaled to ``total``.
+
+    Args:
+        weights: float [..., K].
+        keep: bool [..., K] (:func:`layer_samples`).
+        total: float [..., 1], the total each ray should carry (default: ``weights``' own).
 
     Returns:
-        float [..., K], the same total per ray as ``weights``.
+        float [..., K], zero outside ``keep``.
     """
-    depths = depths.expand_as(weights)
-    tool = (layer == 1)[..., None]
-    tissue = (layer == -1)[..., None]
-    keep = torch.where(tool, depths <= split, torch.where(tissue, depths >= split, True))
+    if total is None:
+        total = weights.sum(dim=-1, keepdim=True)
     kept = torch.where(keep, weights + 1e-6, 0.0)
-    restricted = kept * (weights.sum(dim=-1, keepdim=True) / kept.sum(dim=-1, keepdim=True))
-    return torch.where((layer == 0)[..., None], weights, restricted)
+    return kept * (total / kept.sum(dim=-1, keepdim=True))

@@ -231,9 +231,13 @@ class TestLayeredLift:
         # layer's first sample): it moves with the near layer's deformation, -16 px.
         torch.testing.assert_close(xy[2, 1], query[2] - torch.tensor([16.0, 0.0]), rtol=0,
                                    atol=1e-4)
-        # The tissue point is behind the slab in frame 1? No: the slab moved away, so it is
-        # visible there; in frame 0 the slab is in front of it (score ~1).
-        assert score[0, 0] > 0.99 and score[0, 1] < 1e-3
+        # Only a point's own layer can hide it: the slab over the tissue point in frame 0
+        # does not (the tool masks do that, tracker.mask_occlusion), while without layers
+        # the same point lifted behind the slab would score ~1 there.
+        assert (score[0] < 1e-3).all()
+        _, behind = track_points(scene, torch.tensor([[to_px(-0.3), 10.0]]), t[:1], 2, H, W,
+                                 RENDER)
+        assert behind[0, 1] > 0.99  # (the same test, unlayered: hidden by the moved slab)
 
     def test_zero_layer_is_the_plain_lift_and_bad_input(self):
         scene = SlabScene([0.0, 0.8])

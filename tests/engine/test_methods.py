@@ -52,6 +52,9 @@ def test_surgmotion_with_command_line_choices(composer):
     assert cfg.rigidity.differentiable is True and cfg.rigidity.form == "distance"
     # The tool terms are on well before the reference's 20 % of the run.
     assert cfg.loss.mask.end <= 0.1 and cfg.loss.rigidity.end <= 0.1
+    # Tool and tissue depth layers, in training and at inference.
+    assert cfg.loss.layers.value > 0 and cfg.loss.layered_correspondence is True
+    assert cfg.tracker.layered_lift is True and cfg.tracker.mask_occlusion == "tissue"
     # Other overrides win over the method too.
     cfg = composer(["+method=surgmotion", *WEIGHT_FREE, "loss.mask.value=3", "rigidity=none"])
     assert cfg.loss.mask.value == 3 and cfg.rigidity.name == "none"
@@ -96,6 +99,8 @@ def test_reference_experiment_sets_every_reproduction_knob(composer):
     assert cfg.train.tool_flow_max_interval is None
     assert cfg.train.tool_match_share == 0.0 and cfg.train.match_pair_share == 0.0
     assert cfg.tracker.mask_occlusion == "off"
+    assert cfg.loss.layers.value == 0.0 and cfg.loss.layered_correspondence is False
+    assert cfg.tracker.layered_lift is False
     assert cfg.render.alpha_uses_interval is False and cfg.render.renormalize is False
     # Still command-line choices win.
     cfg = composer(["+method=surgmotion", *WEIGHT_FREE, "+experiment=reference",

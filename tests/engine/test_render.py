@@ -112,26 +112,31 @@ class TestCompositing:
         assert torch.autograd.gradcheck(fn, (sigma, values))
 
 
-class TestRestrictToLayer:
-    def test_hand_computed(self):
-        depths = torch.tensor([0.0, 0.5, 1.5, 2.0])
-        w = torch.tensor([[0.2, 0.3, 0.4, 0.1]] * 3)
-        layer = torch.tensor([1, -1, 0])
-        out = R.restrict_to_layer(w, depths, layer, split=1.0)
+class TestLayers:
+    def test_layer_samples(self):
+        depths = torch.tensor([0.0, 0.5, 1.0, 1.5, 2.0])
+        keep = R.layer_samples(depths, torch.tensor([1, -1, 0]), split=1.0)
+        assert keep.tolist() == [[True, True, True, False, False],
+                                 [False, False, True, True, True], [True] * 5]
+
+    def test_restrict_to_layer_hand_computed(self):
+        keep = torch.tensor([[True, True, False, False], [False, False, True, True]])
+        w = torch.tensor([[0.2, 0.3, 0.4, 0.1]] * 2)
+        out = R.restrict_to_layer(w, keep, total=torch.tensor([[1.0], [0.5]]))
         eps = 1e-6
-        # Tool: the front two samples, rescaled to the ray's total 1.0.
         front = torch.tensor([0.2 + eps, 0.3 + eps, 0.0, 0.0])
         back = torch.tensor([0.0, 0.0, 0.4 + eps, 0.1 + eps])
         torch.testing.assert_close(out[0], front / front.sum())
-        torch.testing.assert_close(out[1], back / back.sum())
-        torch.testing.assert_close(out[2], w[2])  # 0: unrestricted
+        torch.testing.assert_close(out[1], 0.5 * back / back.sum())
+        # Default total: the weights' own.
+        torch.testing.assert_close(R.restrict_to_layer(w, keep).sum(-1), w.sum(-1))
 
     def test_empty_layer_and_gradient(self):
-        # All of the ray's weight in front: the tissue layer gets a uniform tiny weight,
-        # rescaled to the ray's total, and the result stays differentiable and finite.
-        depths = torch.tensor([[0.0, 0.5, 1.5, 2.0]])
+        # No weight in the kept layer: a tiny uniform weight, rescaled to the total; still
+        # differentiable and finite.
+        keep = torch.tensor([[False, False, True, True]])
         w = torch.tensor([[0.6, 0.4, 0.0, 0.0]], requires_grad=True)
-        out = R.restrict_to_layer(w, depths, torch.tensor([-1]), split=1.0)
+        out = R.restrict_to_layer(w, keep)
         torch.testing.assert_close(out.detach(), torch.tensor([[0.0, 0.0, 0.5, 0.5]]))
         (out * torch.tensor([[0.0, 0.0, 1.0, 0.0]])).sum().backward()
         assert torch.isfinite(w.grad).all() and w.grad.abs().sum() > 0
