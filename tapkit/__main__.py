@@ -75,8 +75,10 @@ def _hydra_config_error(exc: BaseException) -> str | None:
     return message
 
 
-def list_plugins(stream=sys.stdout) -> int:
-    """Print every plugin, its version and components, and the plugins that failed."""
+def list_plugins(stream=None) -> int:
+    """Print every plugin, its version and components, and the plugins that failed (to
+    ``stream``, default the current ``sys.stdout``, looked up at call time)."""
+    stream = sys.stdout if stream is None else stream
     from tapkit.plugins import get_host
     from tapkit.registry import KINDS
 

@@ -67,6 +67,7 @@ def run_pipeline(cfg: DictConfig, host: PluginHost, run_dir: Path | None = None)
     """Run one job. Returns the tools AJ (or all-points AJ) when ground truth exists, so
     Hydra sweepers can optimise it; else None."""
     from tapkit.data import WorkingResolution, load_clip, write_json, write_tracks
+    from tapkit.data.atomic import atomic_write_text
 
     started = time.perf_counter()
     run_dir = Path(run_dir) if run_dir is not None else run_dir_of(cfg)
@@ -147,7 +148,7 @@ def run_pipeline(cfg: DictConfig, host: PluginHost, run_dir: Path | None = None)
     context.timer.seconds["total"] = time.perf_counter() - started
     metrics["timing"] = {k: round(v, 3) for k, v in context.timer.seconds.items()}
     write_json(run_dir / "metrics.json", metrics)
-    OmegaConf.save(cfg, run_dir / "config.yaml", resolve=False)
+    atomic_write_text(run_dir / "config.yaml", OmegaConf.to_yaml(cfg, resolve=False))
 
     print(format_summary(metrics, run_dir))
     for line in context.components.substitutions():

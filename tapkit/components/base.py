@@ -21,9 +21,10 @@ class WeightedConfig(ComponentConfig):
 
     ``checkpoint`` is ``"auto"`` (the library's usual cache location), a path to a local
     file, or ``None`` (random weights: for tests and for training from scratch). When the
-    file is not found, the run substitutes ``fallback`` (a weight-free component of the same
-    kind) if one is named, records the substitution in metrics.json and logs a warning; with
-    ``fallback: null`` it stops with an error that names the path to put the file at.
+    file is not found: a path the user gave stops the run with an error that names it and
+    where to get the file; with ``"auto"`` the run substitutes ``fallback`` (a weight-free
+    component of the same kind) if one is named, records the substitution in metrics.json and
+    logs a warning with the same advice, and with ``fallback: null`` it stops with that error.
     """
 
     checkpoint: str | None = "auto"  # "auto" (library cache), a file path, or null (random)
