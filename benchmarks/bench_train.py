@@ -5,6 +5,7 @@ Usage::
 
     python benchmarks/bench_train.py                      # fast + paper, fp32 + bf16, 3 steps
     python benchmarks/bench_train.py --presets paper --steps 3
+    python benchmarks/bench_train.py --presets paper,paper:affine8   # + the reference's affine
     python benchmarks/bench_train.py --quick --out /tmp/t.json   # seconds (tests)
 
 What one step is: exactly what :class:`tapkit.engine.module.TTOModule` does per batch, without
@@ -58,13 +59,20 @@ REFERENCE_STEP_S = 24.0
 
 def preset_configs(name: str):
     """(RealNVPConfig, RenderConfig, TrainConfig, LossConfig) of a preset: the schema
-    defaults with the preset's nodes over them (interpolations such as ``${seed}`` skipped)."""
+    defaults with the preset's nodes over them (interpolations such as ``${seed}`` skipped).
+    ``<preset>:affine8`` is the preset with the reference's accidental 8-layer affine MLP
+    (REFERENCE.md 7.13), i.e. the reference's exact architecture and outputs."""
     import yaml
 
     from tapkit.engine.config import LossConfig, Ramp, RenderConfig, TrainConfig
     from tapkit.models.config import RealNVPConfig
 
+    name, _, variant = name.partition(":")
+    if variant not in ("", "affine8"):
+        raise SystemExit(f"unknown preset variant {variant!r} (known: affine8)")
     node = yaml.safe_load((PRESETS / f"{name}.yaml").read_text()) or {}
+    if variant == "affine8":
+        node.setdefault("deformation", {})["affine_layers"] = 8
 
     def build(cls, values):
         known = {f.name for f in fields(cls)}
@@ -238,7 +246,7 @@ def main(argv: list[str] | None = None) -> int:
                 floor = case["step_flop"] / (rates[f"{device}_{precision}"] * 1e9)
                 case["floor_seconds"] = floor
                 case["x_floor"] = case["seconds"]["median"] / floor
-                if preset == "paper" and device == "cpu":
+                if preset.partition(":")[0] == "paper" and device == "cpu":
                     case["speedup_vs_reference"] = REFERENCE_STEP_S / case["seconds"]["median"]
                 cases.append(case)
                 print(f"  {device} {preset} {precision}: {case['seconds']['median']:.3f} s/step",
