@@ -38,10 +38,12 @@ def occlusion_epsilon(render: RenderConfig) -> float:
 
 
 def _weights(model: DeformationModel, canonical: torch.Tensor, render: RenderConfig,
-             keep: torch.Tensor | None = None):
+             keep: torch.Tensor | None = None, sigma: torch.Tensor | None = None):
     """Compositing weights of the rays of ``canonical`` [..., K, 3]; with ``keep`` (bool
-    [..., K]) the density outside it is 0, so the kept samples are rendered on their own."""
-    _, sigma = model.canonical_field(canonical)
+    [..., K]) the density outside it is 0, so the kept samples are rendered on their own.
+    ``sigma`` [..., K]: the field's densities there, when already computed."""
+    if sigma is None:
+        _, sigma = model.canonical_field(canonical)
     if keep is not None:
         sigma = torch.where(keep, sigma, 0.0)
     return R.render_weights(
@@ -136,9 +138,10 @@ def track_points(
         else:
             # The query's own layer rendered on its own, carrying the whole ray's weight.
             keep_q = R.layer_samples(depths, layer, layer_split)  # [n, K]
-            total = _weights(model, canonical, render).sum(dim=-1, keepdim=True)
-            weights_q = R.restrict_to_layer(_weights(model, canonical, render, keep_q), keep_q,
-                                            total)
+            _, sigma_q = model.canonical_field(canonical)
+            total = _weights(model, canonical, render, sigma=sigma_q).sum(dim=-1, keepdim=True)
+            alone = _weights(model, canonical, render, keep_q, sigma=sigma_q)
+            weights_q = R.restrict_to_layer(alone, keep_q, total)
         if max_loc:
             best = weights_q.argmax(dim=-1)
             source = canonical.gather(1, best[:, None, None].expand(n, 1, 3))[:, 0]  # [n, 3]
