@@ -1,7 +1,7 @@
 # @package _global_
 # CPU-sized (the default preset): the 40-frame 320x256 demo end to end (preprocessing,
 # training, inference) within 10 minutes on 2 CPU cores (docs/results.md has the measured
-# time: 9 min 36 s end to end, 0.66 s per step in the run): 800 steps, the rest is
+# time: 9 min 28 s end to end, 0.65 s per step in the run): 800 steps, the rest is
 # preprocessing (~50 s), loading the flows (~15 s) and start-up. Widths 128, 8 pairs x 128
 # points x 16 samples, bf16 autocast (AVX-512 BF16 / AMX where the CPU has them).
 # The learning rates are 10x the reference's, which are tuned for 100k steps: at 500 steps on
