@@ -132,3 +132,23 @@ def safe_load_pickle(path: str | os.PathLike) -> Any:
             hint="the file may be truncated or not a pickle; re-download it or convert it "
             "to .npz (docs/formats.md)",
         ) from exc
+
+
+def load_npz_arrays(path: str | os.PathLike, what: str, hint: str) -> dict[str, np.ndarray]:
+    """Every array of an ``.npz`` (read without unpickling), as a plain dict.
+
+    Args:
+        path: the file.
+        what: what the file is, for the error ("TAP-Vid file", "annotation file").
+        hint: what to do when it cannot be read.
+
+    Raises:
+        DataError: naming the file, when numpy cannot read it (truncated, not an npz, or
+            holding object arrays, which would need pickle).
+    """
+    try:
+        with np.load(path, allow_pickle=False) as npz:
+            return {key: npz[key] for key in npz.files}
+    except Exception as exc:
+        raise DataError(f"cannot read {what} {path}: {type(exc).__name__}: {exc}",
+                        hint=hint) from exc

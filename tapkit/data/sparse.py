@@ -29,6 +29,7 @@ from tapkit.data.frames import (
 )
 from tapkit.data.masks import DEFAULT_MASK_THRESHOLD, read_masks
 from tapkit.data.queries import validate_queries
+from tapkit.data.safe_pickle import load_npz_arrays
 from tapkit.data.truth import check_array, select_truth_frames
 from tapkit.data.video import DEFAULT_FPS
 from tapkit.errors import DataError
@@ -53,14 +54,8 @@ def read_sparse_tracks(path: str | os.PathLike, num_frames: int | None = None) -
     path = Path(path)
     if not path.is_file():
         raise DataError(f"sparse label file {path} does not exist", hint="check data.path")
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            arrays = {key: npz[key] for key in npz.files}
-    except Exception as exc:
-        raise DataError(
-            f"cannot read sparse label file {path}: {type(exc).__name__}: {exc}",
-            hint="the file may be truncated or not an npz",
-        ) from exc
+    arrays = load_npz_arrays(path, "sparse label file",
+                             "the file may be truncated or not an npz")
     for key in SPARSE_KEYS:
         if key not in arrays:
             raise DataError(

@@ -36,7 +36,7 @@ from tapkit.data.frames import (
 )
 from tapkit.data.masks import DEFAULT_MASK_THRESHOLD, read_masks
 from tapkit.data.queries import validate_queries
-from tapkit.data.safe_pickle import safe_load_pickle
+from tapkit.data.safe_pickle import load_npz_arrays, safe_load_pickle
 from tapkit.data.truth import check_array, select_truth_frames
 from tapkit.data.video import DEFAULT_FPS
 from tapkit.errors import DataError
@@ -108,14 +108,8 @@ def find_annotation(root: str | os.PathLike, sequence: str) -> Path | None:
 def _load_annotation_dict(path: Path) -> dict[str, Any]:
     """The annotation as the nested pkl dict, whichever file format it is in."""
     if path.suffix.lower() == ".npz":
-        try:
-            with np.load(path, allow_pickle=False) as npz:
-                flat = {key: npz[key] for key in npz.files}
-        except Exception as exc:
-            raise DataError(
-                f"cannot read annotation file {path}: {type(exc).__name__}: {exc}",
-                hint="the file may be truncated; re-create it (docs/formats.md)",
-            ) from exc
+        flat = load_npz_arrays(path, "annotation file",
+                               "the file may be truncated; re-create it (docs/formats.md)")
         annotation: dict[str, Any] = {}
         if "video" in flat:
             annotation["video"] = flat["video"]

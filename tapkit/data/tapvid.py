@@ -29,7 +29,7 @@ import numpy as np
 
 from tapkit.data.frames import select_indices, to_rgb8
 from tapkit.data.queries import validate_queries
-from tapkit.data.safe_pickle import safe_load_pickle
+from tapkit.data.safe_pickle import load_npz_arrays, safe_load_pickle
 from tapkit.data.truth import check_array, select_truth_frames
 from tapkit.errors import DataError
 from tapkit.types import Clip, GroundTruth, Queries, Tracks
@@ -94,14 +94,10 @@ def tapvid_to_npz_dict(content: dict | list) -> dict[str, np.ndarray]:
 
 def _load_tapvid_npz(path: Path) -> dict[str, dict[str, Any]]:
     """The ``name -> entry`` dict of a TAP-Vid ``.npz`` (module doc)."""
-    try:
-        with np.load(path, allow_pickle=False) as npz:
-            flat = {key: npz[key] for key in npz.files}
-    except Exception as exc:
-        raise DataError(
-            f"cannot read TAP-Vid file {path}: {type(exc).__name__}: {exc}",
-            hint="the file may be truncated or not an npz; re-create it (docs/formats.md)",
-        ) from exc
+    flat = load_npz_arrays(
+        path, "TAP-Vid file",
+        "the file may be truncated or not an npz; re-create it (docs/formats.md)",
+    )
     entries: dict[str, dict[str, Any]] = {}
     for key, array in flat.items():
         name, _, field = key.rpartition("/")
