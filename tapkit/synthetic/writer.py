@@ -19,15 +19,14 @@ import dataclasses
 import hashlib
 import io
 import json
-import os
 import pickle
 import re
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from tapkit.data.atomic import atomic_write_bytes
 from tapkit.synthetic.scene import SceneConfig, SyntheticScene, generate_scene
 
 __all__ = ["GENERATOR_VERSION", "config_hash", "ensure_demo", "write_surgicalmotion"]
@@ -52,20 +51,6 @@ def config_hash(cfg: SceneConfig) -> str:
             del config[knob]
     payload = json.dumps({"config": config, "version": GENERATOR_VERSION}, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:16]
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    """Write bytes to ``path`` through a temporary file in the same folder and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _encode(ext: str, image: np.ndarray, params: list[int] | None = None) -> bytes:
@@ -132,20 +117,20 @@ def write_surgicalmotion(scene: SyntheticScene, root: Path, write_flow: bool = F
         jpeg += [cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
     for t in range(scene.num_frames):
         bgr = cv2.cvtColor(scene.frames[t], cv2.COLOR_RGB2BGR)
-        _atomic_write(color / f"{t:05d}.jpg", _encode(".jpg", bgr, jpeg))
+        atomic_write_bytes(color / f"{t:05d}.jpg", _encode(".jpg", bgr, jpeg))
         m = scene.tool_masks[t].astype(np.uint8) * 255
-        _atomic_write(mask / f"{t:05d}.png", _encode(".png", m))
+        atomic_write_bytes(mask / f"{t:05d}.png", _encode(".png", m))
     _remove_stale_frames(color, ".jpg", scene.num_frames)
     _remove_stale_frames(mask, ".png", scene.num_frames)
 
     pkl = pickle.dumps(annotation(scene), protocol=4)
-    _atomic_write(root / "Anotation" / f"{scene.name}.pkl", pkl)
+    atomic_write_bytes(root / "Anotation" / f"{scene.name}.pkl", pkl)
 
     if write_flow:
         flow, valid = scene.forward_flows
         buf = io.BytesIO()
         np.savez_compressed(buf, flow=flow, valid=valid)
-        _atomic_write(root / "flow_gt" / scene.name / "forward.npz", buf.getvalue())
+        atomic_write_bytes(root / "flow_gt" / scene.name / "forward.npz", buf.getvalue())
 
     info = {
         "name": scene.name,
@@ -156,7 +141,7 @@ def write_surgicalmotion(scene: SyntheticScene, root: Path, write_flow: bool = F
         "fps": scene.fps,
         "flow": bool(write_flow),
     }
-    _atomic_write(manifest, (json.dumps(info, indent=2, sort_keys=True) + "\n").encode())
+    atomic_write_bytes(manifest, (json.dumps(info, indent=2, sort_keys=True) + "\n").encode())
     return seq
 
 

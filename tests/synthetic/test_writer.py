@@ -141,9 +141,13 @@ class TestAtomicity:
         def broken_replace(src, dst):
             raise OSError("disk full")
 
-        monkeypatch.setattr(writer_module.os, "replace", broken_replace)
-        with pytest.raises(OSError, match="disk full"):
-            writer_module._atomic_write(target, b"new")
+        # The writer writes through tapkit.data.atomic (a failure there is a DataError).
+        import tapkit.data.atomic as atomic_module
+        from tapkit.errors import DataError
+
+        monkeypatch.setattr(atomic_module.os, "replace", broken_replace)
+        with pytest.raises(DataError, match="disk full"):
+            writer_module.atomic_write_bytes(target, b"new")
         assert target.read_bytes() == b"old"
         assert [p.name for p in tmp_path.iterdir()] == ["a.bin"]
 
