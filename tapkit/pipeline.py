@@ -135,6 +135,7 @@ def run_pipeline(cfg: DictConfig, host: PluginHost, run_dir: Path | None = None)
         "device": device,
         "components": context.components.ran,
         "substitutions": context.components.substitutions(),
+        "runtime": dict(context.runtime),
         "outputs": outputs,
     }
     result = None

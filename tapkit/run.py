@@ -80,6 +80,8 @@ class RunContext:
         device: "cpu" or "cuda[:N]", resolved.
         components: the record of what ran (written into metrics.json).
         timer: wall time per stage.
+        runtime: how the process was set up for the work (e.g. ``host_allocator``),
+            written into metrics.json.
     """
 
     cfg: DictConfig
@@ -90,6 +92,7 @@ class RunContext:
     device: str
     components: ComponentRecord = field(default_factory=ComponentRecord)
     timer: StageTimer = field(default_factory=StageTimer)
+    runtime: dict[str, Any] = field(default_factory=dict)
     _supervision: Any = None
     _built: dict[str, Any] = field(default_factory=dict)
 

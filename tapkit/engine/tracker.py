@@ -78,7 +78,8 @@ def fingerprint(cfg: DictConfig, train: TrainConfig, loss: LossConfig, render: R
     the old frames is refused rather than resumed."""
     train_part = {k: v for k, v in asdict(train).items()
                   if k not in ("checkpoint_every", "log_every", "resume", "resume_from",
-                               "num_workers", "preload_max_mb", "lazy_cache_pairs")}
+                               "num_workers", "preload_max_mb", "lazy_cache_pairs",
+                               "host_allocator")}
     # Inference-only render options do not change what was trained.
     render_part = {k: v for k, v in asdict(render).items()
                    if k not in ("max_weight_inference", "occlusion_epsilon")}
@@ -168,6 +169,25 @@ def trainer_options(cfg: DictConfig, device: str, train: TrainConfig) -> dict[st
         log.warning("trainer=cpu: training on the CPU although %s is available (use "
                     "trainer=gpu)", device)
     return options
+
+
+def host_allocator(train: TrainConfig, accelerator: str) -> str:
+    """Apply ``train.host_allocator`` when training on the CPU; what was done, in words.
+
+    On a GPU the step's buffers live in PyTorch's CUDA caching allocator, so malloc is left
+    as it is (:mod:`tapkit.engine.allocator` says why the CPU needs it).
+
+    Raises:
+        ConfigError: ``train.host_allocator`` is not a mode.
+    """
+    from tapkit.engine.allocator import MODES, tune_host_allocator
+
+    if train.host_allocator not in MODES:
+        raise ConfigError(f"train.host_allocator={train.host_allocator!r} is not a mode",
+                          hint=f"choose one of {', '.join(MODES)}")
+    if accelerator != "cpu":
+        return f"system (training on {accelerator})"
+    return tune_host_allocator(train.host_allocator)
 
 
 def find_resume_checkpoint(run_dir: Path, train: TrainConfig) -> Path | None:
@@ -321,6 +341,7 @@ class TTOTracker(Tracker):
         options = trainer_options(context.cfg, context.device, train)
         if train.tf32 and options["accelerator"] in ("gpu", "cuda"):
             torch.set_float32_matmul_precision("high")
+        context.runtime["host_allocator"] = host_allocator(train, options["accelerator"])
         num_frames = int(supervision.num_frames)
         L.seed_everything(train.seed, workers=True, verbose=False)
 

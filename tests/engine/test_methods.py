@@ -142,6 +142,8 @@ def test_method_runs_end_to_end_at_the_test_preset(composer, host, method, tmp_p
     result = run_pipeline(cfg, host, run_dir=tmp_path / method)
     metrics = json.loads((tmp_path / method / "metrics.json").read_text())
     assert metrics["components"]["tracker"]["name"] == "tto"
+    # What the host allocator setting did is part of the run's record.
+    assert metrics["runtime"]["host_allocator"].startswith(("glibc malloc tuned", "system ("))
     assert (tmp_path / method / "checkpoints" / "last.ckpt").is_file()
     assert result is None or 0.0 <= result <= 1.0
     assert "train" in metrics["timing"]
