@@ -21,6 +21,36 @@ import torch.nn.functional as F
 from torch import nn
 
 
+class _FewFeatureLinear(torch.autograd.Function):
+    """``F.linear(x, weight, bias)`` for an input with a handful of features (the filters'
+    1-D times and 3-D points), with a backward that orders the weight gradient's GEMM well.
+
+    Autograd's own ``Linear`` backward forms the weight gradient as ``grad^T @ x``, an
+    [C, M] x [M, D] product whose output is only D = 3 wide: on the CPU that runs at about
+    1 GFLOP/s (303 ms for the colour field's 1,024 x 65,536 x 3 at the paper's sizes, 2
+    cores). ``(x^T @ grad)^T`` is the same sum as a [D, M] x [M, C] product: 42 ms. Values
+    agree to float rounding (the sums run in another order). Used once per filter bank, i.e.
+    four times per colour-field call; double backward is not supported (nothing needs it).
+
+    Shapes: x [M, D], weight [C, D], bias [C] -> [M, C].
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor) -> torch.Tensor:
+        ctx.save_for_backward(x, weight)
+        return F.linear(x, weight, bias)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        x, weight = ctx.saved_tensors
+        grad = grad.contiguous()
+        grad_x = grad @ weight if ctx.needs_input_grad[0] else None
+        grad_weight = (x.t() @ grad).t() if ctx.needs_input_grad[1] else None
+        grad_bias = grad.sum(0) if ctx.needs_input_grad[2] else None
+        return grad_x, grad_weight, grad_bias
+
+
 class GaborFilter(nn.Module):
     """One Gabor filter bank: ``sin(W x + b) * exp(-gamma / 2 * ||x - mu||^2)``.
 
@@ -57,7 +87,7 @@ class GaborFilter(nn.Module):
         w, mu = self.linear.weight, self.mu
         # One GEMM gives both W x + b and the cross term of ||x - mu||^2 = |x|^2 + |mu|^2
         # - 2 x.mu: the inner dimension is tiny, so the two products share one pass over x.
-        both = F.linear(
+        both = _FewFeatureLinear.apply(
             x, torch.cat([w, -2.0 * mu]), torch.cat([self.linear.bias, mu.square().sum(-1)])
         )
         phase, cross = both.split(w.shape[0], dim=-1)

@@ -45,6 +45,43 @@ _AXES = {"x": 0, "y": 1, "z": 2}
 _LEAKY_SLOPE = 0.01  # nn.LeakyReLU's default, as the reference
 
 
+class _LeakyReLU(torch.autograd.Function):
+    """``F.leaky_relu(x, slope)`` (slope > 0) with a faster CPU backward.
+
+    ATen's ``leaky_relu_backward`` takes 26 ms for a [65,536, 256] float32 gradient on the
+    2-core CPU machine, 4x an elementwise multiply, and the couplings call it about 90 times
+    per paper-sized step (2.1 s of a 13 s step). The same gradient as ``threshold_backward``
+    (grad where y > 0, else 0) then ``lerp(grad, that, 1 - slope)`` takes 12 ms: where y > 0
+    it returns grad exactly, elsewhere grad * (1 - (1 - slope)), equal to grad * slope up to
+    the rounding of 1 - slope (relative 1e-6 in fp32). y > 0 exactly where x > 0 because slope > 0, so the
+    output is saved instead of the input. Double backward is not supported (nothing needs it).
+
+    Shapes: any -> the same.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, slope: float) -> torch.Tensor:
+        y = F.leaky_relu(x, slope)
+        ctx.slope = slope
+        ctx.save_for_backward(y)
+        return y
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad: torch.Tensor):
+        (y,) = ctx.saved_tensors
+        passed = torch.ops.aten.threshold_backward(grad, y, 0.0)
+        return torch.lerp(grad, passed, 1.0 - ctx.slope), None
+
+
+def leaky_relu(x: torch.Tensor, slope: float = _LEAKY_SLOPE) -> torch.Tensor:
+    """``F.leaky_relu``; on the CPU with the faster backward of :class:`_LeakyReLU` (on a GPU
+    ATen's fused backward is the faster one)."""
+    if x.device.type == "cpu" and x.requires_grad and torch.is_grad_enabled():
+        return _LeakyReLU.apply(x, slope)
+    return F.leaky_relu(x, slope)
+
+
 def _full_precision(x: torch.Tensor) -> torch.Tensor:
     """``x`` in at least fp32 (fp64 stays fp64: the contract's round trip runs in double)."""
     return x if x.dtype in (torch.float32, torch.float64) else x.float()
@@ -149,11 +186,11 @@ class Coupling(nn.Module):
         kept = torch.stack([coords[i] for i in self.kept], dim=-1)  # [B, P, 2]
         # Out-of-place activations on purpose: F.linear of a 3-D input with a bias returns a
         # view, and an in-place op on it makes autograd clone and copy every gradient.
-        h = F.leaky_relu(self.pe_proj(self.pe(kept)), _LEAKY_SLOPE)
+        h = leaky_relu(self.pe_proj(self.pe(kept)))
         h = F.linear(h, self.st_in.weight[:, self.code_dim :])
-        h = F.leaky_relu(h + row_bias.to(h.dtype)[:, None, :], _LEAKY_SLOPE)
+        h = leaky_relu(h + row_bias.to(h.dtype)[:, None, :])
         for layer in self.st_hidden:
-            h = F.leaky_relu(layer(h), _LEAKY_SLOPE)
+            h = leaky_relu(layer(h))
         st = self.st_out(h).to(coords[0].dtype)
         s = st[..., 0].clamp(-self.s_clamp, self.s_clamp)
         return s, st[..., 1]

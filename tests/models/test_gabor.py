@@ -82,3 +82,43 @@ class TestGaborNet:
         assert torch.isfinite(low).all()
         err = (low - full).abs().max() / full.abs().max()
         assert err < 0.05
+
+
+class TestFewFeatureLinear:
+    """The filters' linear map with its reordered weight-gradient GEMM."""
+
+    def test_gradcheck(self):
+        from tapkit.models.gabor import _FewFeatureLinear
+
+        g = torch.Generator().manual_seed(0)
+        x = torch.rand(11, 3, dtype=torch.float64, generator=g, requires_grad=True)
+        w = torch.rand(5, 3, dtype=torch.float64, generator=g, requires_grad=True)
+        b = torch.rand(5, dtype=torch.float64, generator=g, requires_grad=True)
+        assert torch.autograd.gradcheck(_FewFeatureLinear.apply, (x, w, b))
+
+    def test_same_values_and_gradients_as_linear_in_float32(self):
+        from tapkit.models.gabor import _FewFeatureLinear
+
+        g = torch.Generator().manual_seed(1)
+        x = torch.randn(4096, 3, generator=g)
+        w = torch.randn(64, 3, generator=g)
+        b = torch.randn(64, generator=g)
+        grad = torch.randn(4096, 64, generator=g)
+        results = []
+        for fn in (torch.nn.functional.linear, _FewFeatureLinear.apply):
+            leaves = [t.clone().requires_grad_() for t in (x, w, b)]
+            out = fn(*leaves)
+            out.backward(grad)
+            results.append([out, *(t.grad for t in leaves)])
+        for ours, theirs in zip(*results):
+            torch.testing.assert_close(ours, theirs, rtol=1e-5, atol=1e-4)
+
+    def test_the_network_uses_it_and_still_matches_the_reference_gradient(self):
+        torch.manual_seed(0)
+        net = GaborNet(3, 16, 4, n_layers=2).double()
+        x = (torch.rand(9, 3, dtype=torch.float64) * 2 - 1).requires_grad_()
+        ours = torch.autograd.grad(net(x).square().sum(), [x, *net.parameters()])
+        theirs = torch.autograd.grad(_naive_forward(net, x).square().sum(),
+                                     [x, *net.parameters()])
+        for a, b in zip(ours, theirs):
+            torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)

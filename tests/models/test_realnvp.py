@@ -277,3 +277,39 @@ class TestMixedPrecision:
     def test_buffers_follow_dtype(self):
         model = tiny().double()
         assert all(b.dtype == torch.float64 for b in model.buffers())
+
+
+class TestLeakyReLU:
+    """The couplings' LeakyReLU with the faster CPU backward (threshold_backward + lerp)."""
+
+    def test_gradcheck(self):
+        from tapkit.models.realnvp import _LeakyReLU
+
+        x = torch.randn(7, 13, dtype=torch.float64, requires_grad=True)
+        assert torch.autograd.gradcheck(lambda t: _LeakyReLU.apply(t, 0.01), (x,))
+
+    @pytest.mark.parametrize("dtype, rtol", [(torch.float32, 2e-6), (torch.bfloat16, 1e-2)])
+    def test_same_output_and_gradient_as_aten(self, dtype, rtol):
+        from tapkit.models.realnvp import leaky_relu
+
+        g = torch.Generator().manual_seed(0)
+        x = torch.randn(64, 256, generator=g).to(dtype)
+        x[0, :8] = 0.0  # the kink: both give the negative slope there
+        grad = torch.randn(64, 256, generator=g).to(dtype)
+        ours_x, aten_x = x.clone().requires_grad_(), x.clone().requires_grad_()
+        ours, aten = leaky_relu(ours_x), torch.nn.functional.leaky_relu(aten_x, 0.01)
+        ours.backward(grad)
+        aten.backward(grad)
+        assert torch.equal(ours, aten)
+        torch.testing.assert_close(ours_x.grad, aten_x.grad, rtol=rtol, atol=0)
+        positive = x > 0
+        assert torch.equal(ours_x.grad[positive], grad[positive])  # exact where x > 0
+
+    def test_without_grad_it_is_plain_leaky_relu(self):
+        from tapkit.models.realnvp import leaky_relu
+
+        x = torch.randn(5, 4)
+        with torch.no_grad():
+            assert leaky_relu(x.requires_grad_()).grad_fn is None
+        torch.testing.assert_close(leaky_relu(x.detach()),
+                                   torch.nn.functional.leaky_relu(x.detach(), 0.01))
