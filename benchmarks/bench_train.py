@@ -15,16 +15,19 @@ weights of the run's last step, plus the SurgMotion terms: mask, ARAP, long-term
 number is the most a step costs), backward, and the Adam step. The batch is random (the cost
 does not depend on the data) and the model randomly initialised, at the sizes of each preset
 (``tapkit/conf/preset/*.yaml``: its ``deformation``, ``render``, ``train`` and ``loss``
-nodes over the schema defaults). Median of ``--steps`` timed steps after one warm-up, in
+nodes over the schema defaults). Median of ``--steps`` timed steps after two warm-up steps, in
 ``fp32`` and under ``torch.autocast(dtype=bfloat16)`` (Lightning's ``bf16-mixed``), on the
 CPU and on CUDA when present.
 
 The floor: FLOPs per step counted from the model's ``nn.Linear`` layers during one forward
 (hooks: rows x in x out MACs), x 2 (FLOPs per MAC) x 3 (backward ~ 2 x forward), over the
 machine's 2048^2 GEMM rate in the same precision measured in the same run. ``x floor`` is
-time / floor. The reference implementation's step at its own sizes is about 24 s on this
-2-core CPU (REFERENCE.md 8.3; 2.4 TFLOP); ``speedup_vs_reference`` divides that by ours at
-the paper preset. ``bf16_error`` compares the bf16 forward to the fp32 one on the same batch
+time / floor. ``speedup_vs_reference`` divides the reference implementation's step at its
+own sizes by ours at the paper presets: measured on this machine by ``bench_reference.py``
+when ``--reference-result`` names its JSON (run the two back to back: this host's speed
+varies from day to day by 2x), else REFERENCE.md 8.3's 24 s (2.4 TFLOP; another day).
+The steps run with the host allocator a training run uses (``train.host_allocator: tuned``,
+:mod:`tapkit.engine.allocator`); ``--host-allocator system`` times them without it. ``bf16_error`` compares the bf16 forward to the fp32 one on the same batch
 (max |xy_j| difference in pixels and relative difference of the total loss).
 The JSON (``--out``, default ``benchmarks/results/train.json``) holds every number.
 """
@@ -32,6 +35,7 @@ The JSON (``--out``, default ``benchmarks/results/train.json``) holds every numb
 from __future__ import annotations
 
 import contextlib
+import json
 import sys
 from dataclasses import fields, replace
 from pathlib import Path
@@ -173,7 +177,8 @@ def make_step(preset: str, device: str, precision: str):
     return step, module, batch, total, (train, render)
 
 
-def bench_case(preset: str, device: str, precision: str, steps: int) -> dict[str, Any]:
+def bench_case(preset: str, device: str, precision: str, steps: int,
+               warmup: int = 2) -> dict[str, Any]:
     import torch
 
     step, module, batch, total, (train, render) = make_step(preset, device, precision)
@@ -182,7 +187,9 @@ def bench_case(preset: str, device: str, precision: str, steps: int) -> dict[str
         total(batch)
     counter.close()
     sync = torch.cuda.synchronize if device.startswith("cuda") else None
-    timing = measure(step, repeats=steps, warmup=1, sync=sync)
+    # Two warm-up steps: the first two grow the heap and Adam's state (20 s against 13 s
+    # at the paper's sizes on 2 cores), the later ones are steady.
+    timing = measure(step, repeats=steps, warmup=warmup, sync=sync)
     return {
         "preset": preset, "device": device, "precision": precision,
         "pairs": train.pairs_per_step, "points": train.points_per_pair,
@@ -214,16 +221,25 @@ def main(argv: list[str] | None = None) -> int:
     parser = base_parser(__doc__.split("\n")[0], "train.json")
     parser.add_argument("--presets", default="fast,paper", help="comma-separated presets")
     parser.add_argument("--precisions", default="fp32,bf16", help="fp32,bf16")
-    parser.add_argument("--steps", type=int, default=3, help="timed steps after 1 warm-up")
+    parser.add_argument("--steps", type=int, default=3, help="timed steps after 2 warm-up steps")
     parser.add_argument("--no-cuda", action="store_true", help="CPU only, even with a GPU")
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads")
+    parser.add_argument("--host-allocator", choices=("tuned", "system"), default="tuned",
+                        help="train.host_allocator for the steps (a run's default: tuned)")
+    parser.add_argument("--reference-result", type=Path, default=None,
+                        help="bench_reference.py's JSON: the reference's step measured on "
+                        "this machine (else REFERENCE.md's 24 s, from another day)")
     args = parser.parse_args(argv)
 
     import torch
     from bench_machine import gemm_rate
 
+    from tapkit.engine.allocator import tune_host_allocator
+
     if args.threads:
         torch.set_num_threads(args.threads)
+    reference = reference_step(args.reference_result)
+    allocator = tune_host_allocator(args.host_allocator)
     presets = ["test"] if args.quick else [p for p in args.presets.split(",") if p]
     precisions = [p for p in args.precisions.split(",") if p]
     steps = 1 if args.quick else args.steps
@@ -242,12 +258,13 @@ def main(argv: list[str] | None = None) -> int:
     for device in devices:
         for preset in presets:
             for precision in precisions:
-                case = bench_case(preset, device, precision, steps)
+                case = bench_case(preset, device, precision, steps,
+                                  warmup=1 if args.quick else 2)
                 floor = case["step_flop"] / (rates[f"{device}_{precision}"] * 1e9)
                 case["floor_seconds"] = floor
                 case["x_floor"] = case["seconds"]["median"] / floor
                 if preset.partition(":")[0] == "paper" and device == "cpu":
-                    case["speedup_vs_reference"] = REFERENCE_STEP_S / case["seconds"]["median"]
+                    case["speedup_vs_reference"] = reference["seconds"] / case["seconds"]["median"]
                 cases.append(case)
                 print(f"  {device} {preset} {precision}: {case['seconds']['median']:.3f} s/step",
                       flush=True)
@@ -260,7 +277,8 @@ def main(argv: list[str] | None = None) -> int:
         "machine": machine_info(),
         "load_average": load_report(before, load_average()),
         "gemm_gflops": rates,
-        "reference_step_seconds": REFERENCE_STEP_S,
+        "host_allocator": allocator,
+        "reference_step": reference,
         "cases": cases,
         "bf16_error": errors,
     }
@@ -269,8 +287,27 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def reference_step(path: Path | None) -> dict[str, Any]:
+    """The reference's CPU step the "vs ref" column divides: measured by bench_reference.py
+    (its as-shipped run) when ``path`` is given, else REFERENCE.md 8.3's 24 s."""
+    if path is None:
+        return {"seconds": REFERENCE_STEP_S, "source": "REFERENCE.md 8.3 (another day's host)"}
+    try:
+        data = json.loads(Path(path).read_text())
+        run = data["runs"]["system"]
+    except (OSError, ValueError, KeyError, TypeError) as error:
+        raise SystemExit(f"--reference-result {path}: not a bench_reference.py result with a "
+                         f"'system' run ({error}); run benchmarks/bench_reference.py --repo ..."
+                         ) from None
+    return {"seconds": float(run["median"]), "source": str(path),
+            "measured": data["machine"].get("date"), "gemm_gflops_fp32": run["gemm_gflops_fp32"]}
+
+
 def print_report(result: dict[str, Any]) -> None:
     print_header("bench_train", result["machine"], result["load_average"])
+    ref = result["reference_step"]
+    print(f"host allocator: {result['host_allocator']}; reference step {ref['seconds']:.1f} s "
+          f"({ref['source']})")
     rows = [
         [c["device"], c["preset"], c["precision"], f"{c['pairs']}x{c['points']}x{c['samples']}",
          c["step_flop"] / 1e12, c["seconds"]["median"], c["seconds"]["min"],
