@@ -78,13 +78,14 @@ def run_reference(repo: Path, python: str, steps: int, warmup: int, threads: int
     command = [python, str(driver), "--data", str(sequence), "--steps", str(steps),
                "--warmup", str(warmup), "--threads", str(threads), "--allocator", allocator,
                "--tapkit-root", str(ROOT)]
-    done = subprocess.run(command, cwd=driver.parent, capture_output=True, text=True)
-    sys.stderr.write(done.stderr[-4000:] if done.returncode else "")
+    # Its progress (a line per step, minutes at full size) goes straight to our stderr.
+    done = subprocess.run(command, cwd=driver.parent, stdout=subprocess.PIPE, text=True)
     lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
     if done.returncode or not lines:
-        tail = "\n".join((done.stdout + done.stderr).splitlines()[-15:])
-        raise RuntimeError(f"the reference's step failed (exit {done.returncode}); its "
-                           f"environment ({python}) may lack a package it imports:\n{tail}")
+        tail = "\n".join(done.stdout.splitlines()[-15:])
+        raise RuntimeError(f"the reference's step failed (exit {done.returncode}, its "
+                           f"messages above); its environment ({python}) may lack a package "
+                           f"it imports{':' if tail else ''}\n{tail}")
     result = json.loads(lines[-1])
     result["patched"] = changed
     result["cuda"] = cuda

@@ -170,6 +170,17 @@ class TestBenchReference:
         assert "is not a SurgicalMotion checkout" in done.stderr
         assert "Traceback" not in done.stderr
 
+    def test_a_reference_that_fails_to_run_is_reported_with_its_error(self, checkout,
+                                                                        tmp_path):
+        (checkout / "trainer.py").write_text("import sklearn_is_not_installed_here\n")
+        done = _run(str(BENCH / "bench_reference.py"), "--repo", str(checkout), "--quick",
+                    "--out", str(tmp_path / "r.json"))
+        assert done.returncode == 2
+        assert "the reference's step failed" in done.stderr
+        assert "may lack a package" in done.stderr
+        assert "sklearn_is_not_installed_here" in done.stderr  # its own message, streamed
+        assert not (tmp_path / "r.json").exists()
+
     def test_times_the_stand_in_and_feeds_bench_train(self, checkout, tmp_path):
         out = tmp_path / "reference.json"
         done = _run(str(BENCH / "bench_reference.py"), "--repo", str(checkout), "--quick",
