@@ -6,9 +6,11 @@ activation and gradient buffers of 8-64 MiB (65,536 ray samples x 256 channels x
 32 MiB on 64-bit Linux) with a fresh ``mmap`` and returns it to the kernel on ``free``, so
 every step touches that memory again page by page: measured on the 2-core CPU machine, a
 third of the paper step was kernel time (98 million minor page faults over 12 steps) and the
-step took 32.4 s; with the buffers kept in the heap it took 15.0 s, bit-identical outputs.
-The public reference code pays the same cost (its step: 32.4 s on the same host, a third of
-it kernel time).
+step took 24-32 s; with the buffers kept in the heap, 15-17 s in the same sessions (the
+allocator does not touch the arithmetic: same losses). The public reference code pays the
+same cost (its step: 34 s on the same host, a third of it kernel time). On a virtual
+machine whose kernel reclaims idle pages (DAMON, as on the project's machines) some faults
+come back, so the gain there varies with the host's memory pressure.
 
 What :func:`tune_host_allocator` does, once per process, on Linux with glibc only:
 ``mallopt(M_MMAP_MAX, 0)`` (large requests come from the heap, whose freed chunks are reused)
