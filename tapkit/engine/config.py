@@ -107,8 +107,9 @@ class TrainConfig:
     precision: str = "32-true"  # Lightning precision: "32-true" or "bf16-mixed"
     tf32: bool = True  # allow TF32 matmuls on CUDA (the reference's torch 1.10 did)
     host_allocator: str = "tuned"  # "tuned": glibc keeps large CPU buffers in the heap (no
-    #                                page faults every step: the paper step 32 -> 15 s on 2
-    #                                cores); "system": malloc as it is (tapkit.engine.allocator)
+    #                                page faults every step: the paper step 24-32 -> 15-17 s
+    #                                on 2 cores); "system": malloc as it is
+    #                                (tapkit.engine.allocator)
     nan_policy: str = "skip"  # "skip" the step and log it, or "stop" with a clear error
     checkpoint_every: int = 1000  # steps between checkpoints (resume source)
     resume: bool = True  # continue from <run dir>/checkpoints/last.ckpt when it exists
