@@ -3,8 +3,9 @@ code, for timing its training step on this machine (``bench_reference.py``).
 
 Nothing of the reference is in this repository: :func:`prepare_checkout` copies the user's own
 clone of https://github.com/zhanbh1019/SurgicalMotion into a scratch folder and, on a machine
-without CUDA, rewrites its hard-coded ``device='cuda'`` defaults to ``'cpu'`` (three places;
-nothing else changes, so a step computes what it computes on the authors' GPU).
+without CUDA, rewrites its hard-coded ``device='cuda'`` defaults to ``'cpu'`` (seven in four
+files of the stored 6b68d96, three of them on the training path; nothing else changes, so a
+step computes what it computes on the authors' GPU).
 
 The layout (REFERENCE.md section 1, what ``loaders/raft.py`` reads), for F frames of H x W:
 
