@@ -20,7 +20,7 @@ in the same process just before.
 
 Usage (from the prepared checkout)::
 
-    python reference_driver.py --data SEQ [--steps 4] [--warmup 3] [--threads 2]
+    python reference_driver.py --data SEQ --tapkit-root ROOT [--steps 4] [--warmup 3] [--threads 2]
         [--allocator system|tuned]
 """
 
@@ -47,14 +47,17 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--allocator", choices=("system", "tuned"), default="system",
                         help="tuned: tapkit's host allocator setting (tapkit.engine.allocator)")
-    parser.add_argument("--tapkit-root", default=None, help="for --allocator tuned")
+    parser.add_argument("--tapkit-root", required=True,
+                        help="tapkit's checkout: its allocator setting and GEMM timer")
     args = parser.parse_args()
+    # Appended, not prepended: the reference's own modules (config, train, ...) come first.
+    sys.path.append(str(Path(args.tapkit_root) / "benchmarks"))
 
     for name in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
         os.environ[name] = str(args.threads)
     allocator = "system (as the reference ships)"
     if args.allocator == "tuned":
-        sys.path.insert(0, str(args.tapkit_root))
+        sys.path.append(str(args.tapkit_root))
         from tapkit.engine.allocator import tune_host_allocator  # stdlib-only module
 
         allocator = tune_host_allocator("tuned")
@@ -85,7 +88,9 @@ def main() -> int:
             shuffle=sampler is None, pin_memory=False)
         with contextlib.redirect_stdout(sys.stderr):  # it prints "No ckpts found ..."
             trainer = BaseTrainer(config)
-        gemm = _gemm_rate(torch)
+        from bench_machine import gemm_rate  # stdlib + torch, like this driver
+
+        gemm = gemm_rate(2048, "fp32", "cpu", repeats=5, warmup=2)["gflops"]
         batches = iter(loader)
         step = trainer.step + 1
         steps, loads, user, system, faults = [], [], [], [], []
@@ -123,19 +128,6 @@ def main() -> int:
         shutil.rmtree(scratch, ignore_errors=True)
     print(json.dumps(result))
     return 0
-
-
-def _gemm_rate(torch, n: int = 2048, repeats: int = 5) -> float:
-    """Median fp32 GFLOP/s of an n x n matmul, this process, these threads."""
-    a, b = torch.randn(n, n), torch.randn(n, n)
-    for _ in range(2):
-        torch.mm(a, b)
-    rates = []
-    for _ in range(repeats):
-        started = time.perf_counter()
-        torch.mm(a, b)
-        rates.append(2 * n ** 3 / (time.perf_counter() - started) / 1e9)
-    return statistics.median(rates)
 
 
 if __name__ == "__main__":
