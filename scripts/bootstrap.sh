@@ -19,6 +19,19 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ]; then
   exit 0
 fi
 
+# A fresh install unpacks about 6 GiB (torch 2.14.1 is a CUDA build); pip would otherwise fail
+# minutes in with "No space left on device" and a half-filled .venv. Check first and say why.
+need_gib=7
+if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
+  free_gib=$(df -Pk .venv | awk 'NR==2 {print int($4 / 1048576)}')
+  if [ "${free_gib:-0}" -lt "$need_gib" ]; then
+    echo "bootstrap: only ${free_gib} GiB free on the disk holding $(pwd)/.venv; installing torch and" >&2
+    echo "bootstrap: torchvision needs about ${need_gib} GiB. Free some space (old clones and their .venv" >&2
+    echo "bootstrap: folders, ~/.cache/pip) and rerun: nothing was installed yet." >&2
+    exit 1
+  fi
+fi
+
 # torch 2.14.1 + torchvision 0.29.1 are the builds that work together (RAFT and SAM need
 # torchvision); on this project's machines pip takes both from the local disk.
 plugins=()
