@@ -7,16 +7,21 @@ activation and gradient buffers of 8-64 MiB (65,536 ray samples x 256 channels x
 every step touches that memory again page by page: measured on the 2-core CPU machine, a
 third of the paper step was kernel time (98 million minor page faults over 12 steps) and the
 step took 24-32 s; with the buffers kept in the heap, 15-17 s in the same sessions (the
-allocator does not touch the arithmetic: same losses). The public reference code pays the
+allocator does not touch the arithmetic: same losses). The heap must not be trimmed either:
+the paper step peaks at 13 GB and frees most of it at the end of the backward pass, so any
+finite trim threshold hands gigabytes back to the kernel every step, to be faulted in again
+by the next (a 1 GiB threshold still cost 0.8-1.1 million faults, 4-7 s of kernel time and
+3-4 s of wall time per paper step; docs/results.md). The public reference code pays the
 same cost (its step: 34 s on the same host, a third of it kernel time). On a virtual
 machine whose kernel reclaims idle pages (DAMON, as on the project's machines) some faults
 come back, so the gain there varies with the host's memory pressure.
 
 What :func:`tune_host_allocator` does, once per process, on Linux with glibc only:
 ``mallopt(M_MMAP_MAX, 0)`` (large requests come from the heap, whose freed chunks are reused)
-and a 1 GiB ``M_TRIM_THRESHOLD`` / 64 MiB ``M_TOP_PAD`` (the heap is not shrunk and regrown
-every step). The cost: memory freed late in a run is not handed back to the system until the
-process ends, so the resident size stays at its peak. ``train.host_allocator: system``
+and ``M_TRIM_THRESHOLD=-1`` / a 64 MiB ``M_TOP_PAD`` (the heap is never shrunk, so it is not
+regrown every step; -1 is mallopt's documented "never trim"). The cost: memory freed in a run
+is not handed back to the system until the process ends, so the resident size stays at its
+peak, which a training loop reaches again every step anyway. ``train.host_allocator: system``
 leaves malloc alone; so does an allocator preloaded by the user (jemalloc, tcmalloc, mimalloc
 in ``LD_PRELOAD``) or glibc tunables set in ``GLIBC_TUNABLES``, which take precedence.
 GPU memory is not affected (PyTorch's CUDA caching allocator already reuses blocks).
@@ -40,7 +45,7 @@ _M_TRIM_THRESHOLD = -1
 _M_TOP_PAD = -2
 _M_MMAP_MAX = -4
 
-_TRIM_THRESHOLD = 1 << 30
+_TRIM_THRESHOLD = -1  # never trim (mallopt(3))
 _TOP_PAD = 64 << 20
 _PRELOADED = ("jemalloc", "tcmalloc", "mimalloc")
 
@@ -85,7 +90,7 @@ def tune_host_allocator(mode: str = "tuned") -> str:
         log.warning("host allocator: glibc refused mallopt; large buffers stay mmap-backed")
         return _state
     _state = ("glibc malloc tuned (large buffers from the heap: M_MMAP_MAX=0, "
-              "M_TRIM_THRESHOLD=1 GiB, M_TOP_PAD=64 MiB)")
+              "M_TRIM_THRESHOLD=-1 (never trim), M_TOP_PAD=64 MiB)")
     log.info("host allocator: %s", _state)
     return _state
 

@@ -29,19 +29,20 @@ STEPS = textwrap.dedent("""
     import torch
     from tapkit.engine.allocator import tune_host_allocator
     done = tune_host_allocator(sys.argv[1])
+    sizes = json.loads(sys.argv[2])
     faults = []
-    for _ in range(8):
+    for _ in range(int(sys.argv[3])):
         before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-        buffers = [torch.empty(mib * 256 * 1024).fill_(1.0) for mib in (64, 16, 32, 64, 8, 64)]
+        buffers = [torch.empty(mib * 256 * 1024).fill_(1.0) for mib in sizes]
         del buffers
         faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - before)
     print(json.dumps({"done": done, "faults": faults}))
 """)
 
 
-def _steps(mode: str) -> dict:
-    result = subprocess.run([sys.executable, "-c", STEPS, mode], capture_output=True,
-                            text=True, timeout=120)
+def _steps(mode: str, sizes_mib=(64, 16, 32, 64, 8, 64), steps: int = 8) -> dict:
+    result = subprocess.run([sys.executable, "-c", STEPS, mode, json.dumps(list(sizes_mib)),
+                             str(steps)], capture_output=True, text=True, timeout=120)
     assert result.returncode == 0, result.stderr
     return json.loads(result.stdout.strip().splitlines()[-1])
 
@@ -57,6 +58,19 @@ def test_tuned_stops_faulting_the_buffers_in_every_step():
     # The setting: the first step faults them in, the last steps reuse them.
     assert tuned["faults"][0] > 0.8 * pages
     assert sum(tuned["faults"][-3:]) < 0.25 * sum(system["faults"][-3:])
+
+
+
+@pytest.mark.skipif(not GLIBC_LINUX, reason="the setting exists for glibc on Linux only")
+def test_a_step_that_frees_gigabytes_is_not_trimmed_and_faulted_in_again():
+    # 2.5 GiB per step, all freed at its end, as a paper-sized backward pass frees its
+    # activations: a finite trim threshold (glibc's default, or the 1 GiB this setting once
+    # used: 1.9 GiB faulted in again every step of this loop) hands the heap's top back to
+    # the kernel every step. Two steps to settle, then nothing.
+    tuned = _steps("tuned", sizes_mib=(64,) * 40, steps=5)
+    pages = 40 * 64 * 256
+    assert tuned["faults"][0] > 0.8 * pages
+    assert max(tuned["faults"][2:]) < 0.05 * pages
 
 
 class TestModes:
