@@ -10,9 +10,10 @@ step took 24-32 s; with the buffers kept in the heap, 15-17 s in the same sessio
 allocator does not touch the arithmetic: same losses). The heap must not be trimmed either:
 the paper step peaks at 13 GB and frees most of it at the end of the backward pass, so any
 finite trim threshold hands gigabytes back to the kernel every step, to be faulted in again
-by the next (a 1 GiB threshold still cost 0.8-1.1 million faults, 3.9-7.5 s of kernel time and
-2-5 s of wall time per paper step in two interleaved rounds; docs/results.md). The public reference code pays the
-same cost (its step: 34 s on the same host, a third of it kernel time). On a virtual
+by the next (a 1 GiB threshold still cost 0.8-1.1 million faults, 3.9-7.5 s of kernel time
+and 2-5 s of wall time per paper step in two interleaved rounds; docs/results.md). The public
+reference code pays the same cost (its step: 34 s on the same host, a third of it kernel
+time). On a virtual
 machine whose kernel reclaims idle pages (DAMON, as on the project's machines) some faults
 come back, so the gain there varies with the host's memory pressure.
 

@@ -60,7 +60,6 @@ def test_tuned_stops_faulting_the_buffers_in_every_step():
     assert sum(tuned["faults"][-3:]) < 0.25 * sum(system["faults"][-3:])
 
 
-
 @pytest.mark.skipif(not GLIBC_LINUX, reason="the setting exists for glibc on Linux only")
 def test_a_step_that_frees_gigabytes_is_not_trimmed_and_faulted_in_again():
     # 2.5 GiB per step, all freed at its end, as a paper-sized backward pass frees its
