@@ -27,8 +27,9 @@ own sizes by ours at the paper presets: measured on this machine by ``bench_refe
 when ``--reference-result`` names its JSON (run the two back to back: this host's speed
 varies from day to day by 2x), else REFERENCE.md 8.3's 24 s (2.4 TFLOP; another day).
 The steps run with the host allocator a training run uses (``train.host_allocator: tuned``,
-:mod:`tapkit.engine.allocator`); ``--host-allocator system`` times them without it. ``bf16_error`` compares the bf16 forward to the fp32 one on the same batch
-(max |xy_j| difference in pixels and relative difference of the total loss).
+:mod:`tapkit.engine.allocator`); ``--host-allocator system`` times them without it.
+``bf16_error`` compares the bf16 forward to the fp32 one on the same batch (max |xy_j|
+difference in pixels and relative difference of the total loss).
 The JSON (``--out``, default ``benchmarks/results/train.json``) holds every number.
 """
 

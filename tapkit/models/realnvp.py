@@ -53,8 +53,8 @@ class _LeakyReLU(torch.autograd.Function):
     per paper-sized step (2.1 s of a 13 s step). The same gradient as ``threshold_backward``
     (grad where y > 0, else 0) then ``lerp(grad, that, 1 - slope)`` takes 12 ms: where y > 0
     it returns grad exactly, elsewhere grad * (1 - (1 - slope)), equal to grad * slope up to
-    the rounding of 1 - slope (relative 1e-6 in fp32). y > 0 exactly where x > 0 because slope > 0, so the
-    output is saved instead of the input. Double backward is not supported (nothing needs it).
+    the rounding of 1 - slope (relative 1e-6 in fp32). y > 0 exactly where x > 0 because
+    slope > 0, so the output is saved instead of the input. Double backward is not supported (nothing needs it).
 
     Shapes: any -> the same.
     """

@@ -122,7 +122,9 @@ class TestBijection:
         frames = torch.tensor([2, 0, 1, 2, 0])
         with torch.no_grad():
             together = model.to_canonical(x, frames)
-            single = torch.cat([model.to_canonical(x[b : b + 1], frames[b : b + 1]) for b in range(5)])
+            single = torch.cat(
+                [model.to_canonical(x[b : b + 1], frames[b : b + 1]) for b in range(5)]
+            )
         torch.testing.assert_close(together, single, rtol=1e-6, atol=1e-6)
 
     def test_zeroed_last_layers_give_the_identity(self):
