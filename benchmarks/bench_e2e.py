@@ -128,6 +128,8 @@ def read_metrics(run_dir: Path) -> dict[str, Any]:
         "device": metrics.get("device"),
         "components": {k: v.get("name") for k, v in (metrics.get("components") or {}).items()},
         "substitutions": metrics.get("substitutions", []),
+        # The precision that trained (train.precision=auto's choice on this CPU) and why.
+        "precision": (metrics.get("runtime") or {}).get("precision"),
     }
     for group in ("tools", "tissue", "all"):
         row = metrics.get(group) or {}
@@ -232,12 +234,14 @@ def print_report(result: dict[str, Any]) -> None:
                 r["cpu_user_s"] + r["cpu_system_s"],
                 *[t.get(s) for s in stages],
                 *[None if a is None else 100 * a for a in aj],
+                (r.get("precision") or {}).get("ran", "-"),
             ]
         )
     print(f"\npreset {result['preset']}; seconds, MiB; AJ in percent")
     print(
         table(
-            ["method", "wall", "peak MiB", "CPU s", *stages, "AJ tools", "AJ tissue"],
+            ["method", "wall", "peak MiB", "CPU s", *stages, "AJ tools", "AJ tissue",
+             "precision"],
             rows,
         )
     )

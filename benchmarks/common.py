@@ -121,6 +121,27 @@ def machine_info() -> dict[str, Any]:
         "torch_interop_threads": torch.get_num_interop_threads(),
         "gpu": gpu,
         "git": git_commit(),
+        # What decides bf16's speed on this CPU (train.precision=auto reads the same probe):
+        # the ATen code path, oneDNN's native-bf16 answer, and a 256^3 GEMM in both dtypes.
+        "cpu_precision": cpu_precision(),
+    }
+
+
+def cpu_precision() -> dict[str, Any]:
+    """The CPU's capability and the bf16/fp32 GEMM probe of :mod:`tapkit.engine.precision`
+    (measured now, not read from a cache), with the environment overrides in force."""
+    from tapkit.engine.precision import choose_precision, gemm_probe
+
+    probe = gemm_probe()
+    choice = choose_precision("auto", "cpu", probe=lambda _: probe)
+    return {
+        "capability": probe.capability,
+        "onednn_bf16": probe.onednn_bf16,
+        "fp32_gflops_256": round(probe.fp32_gflops, 2),
+        "bf16_gflops_256": round(probe.bf16_gflops, 2),
+        "auto_precision": choice.precision,
+        "ATEN_CPU_CAPABILITY": os.environ.get("ATEN_CPU_CAPABILITY"),
+        "ONEDNN_MAX_CPU_ISA": os.environ.get("ONEDNN_MAX_CPU_ISA"),
     }
 
 
@@ -266,6 +287,11 @@ def print_header(title: str, machine: dict[str, Any], load: dict[str, Any] | Non
         + (f", {gpu['name']}" if gpu else "")
         + f", {machine['date']}"
     )
+    cpu = machine.get("cpu_precision")
+    if cpu:
+        print(f"CPU {cpu['capability']}, oneDNN bf16 {'yes' if cpu['onednn_bf16'] else 'no'}, "
+              f"GEMM 256^3 fp32 {cpu['fp32_gflops_256']} / bf16 {cpu['bf16_gflops_256']} "
+              f"GFLOP/s -> precision=auto trains in {cpu['auto_precision']}")
     if load is not None:
         print(f"load average before {load['before']}, after {load['after']}")
         if load.get("note"):

@@ -21,7 +21,7 @@ train:
   lr_code: 0.01
   lr_deform: 0.001
   lr_field: 0.003
-  precision: bf16-mixed
+  precision: auto            # bf16-mixed where the CPU runs bf16 natively, else 32-true
   checkpoint_every: 200
   log_every: 25
 render:

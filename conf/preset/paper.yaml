@@ -3,8 +3,9 @@
 # 256 points x 32 samples per ray, the RealNVPConfig default widths (256 couplings, 512
 # field), all-pairs flow, LR halved every 20k. About 2.4 TFLOP per step: hours on a GPU,
 # weeks on a CPU.
-#   python -m tapkit +method=surgmotion preset=paper trainer=gpu
-#   python -m tapkit +method=surgmotion preset=paper trainer=gpu train.precision=bf16-mixed
+#   python -m tapkit +method=surgmotion preset=paper trainer=gpu     (precision auto: bf16
+#                                                        autocast where the GPU has it)
+#   python -m tapkit +method=surgmotion preset=paper trainer=gpu train.precision=32-true
 # The affine pre-layer keeps its intended 2 layers; +experiment=reference restores the
 # released code's accidental 8 (REFERENCE.md 2.2, 7.13).
 train:

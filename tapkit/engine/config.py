@@ -104,7 +104,8 @@ class TrainConfig:
     preload_max_mb: int = 3072  # preload flows (torch, in RAM) when they fit; else load lazily
     lazy_cache_pairs: int = 256  # frame pairs kept in memory when loading lazily
     grad_clip: float = 0.0  # global-norm gradient clipping (0 = off)
-    precision: str = "32-true"  # Lightning precision: "32-true" or "bf16-mixed"
+    precision: str = "auto"  # "auto" (bf16-mixed where the hardware runs bf16 natively, else
+    #                          32-true: tapkit.engine.precision), "32-true", "bf16-mixed", ...
     tf32: bool = True  # allow TF32 matmuls on CUDA (the reference's torch 1.10 did)
     host_allocator: str = "tuned"  # "tuned": glibc keeps large CPU buffers in the heap (no
     #                                page faults every step: the paper step 24-32 -> 15-17 s

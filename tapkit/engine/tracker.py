@@ -26,7 +26,7 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -36,6 +36,7 @@ from omegaconf import DictConfig, OmegaConf
 from tapkit.builtin.config import TTOConfig
 from tapkit.components.tracker import Tracker
 from tapkit.engine.config import LossConfig, RenderConfig, TrainConfig
+from tapkit.engine.precision import choose_precision
 from tapkit.errors import ConfigError
 from tapkit.types import Queries, Tracks
 
@@ -339,6 +340,17 @@ class TTOTracker(Tracker):
         from tapkit.engine.sampling import PairSampler
 
         options = trainer_options(context.cfg, context.device, train)
+        # ``auto`` (and the trainer node's copy of it) becomes the precision this machine
+        # runs fastest (tapkit.engine.precision); the resolved one is fingerprinted, since
+        # the arithmetic differs.
+        choice = choose_precision(str(options["precision"]), options["accelerator"],
+                                  context.device, cache_dir=Path(context.cache_dir).parent)
+        options["precision"] = choice.precision
+        train = replace(train, precision=choice.precision)
+        context.runtime["precision"] = {"requested": choice.requested,
+                                        "ran": choice.precision, "reason": choice.reason,
+                                        "probe": choice.probe}
+        log.info("precision %s (%s)", choice.precision, choice.reason)
         if train.tf32 and options["accelerator"] in ("gpu", "cuda"):
             torch.set_float32_matmul_precision("high")
         context.runtime["host_allocator"] = host_allocator(train, options["accelerator"])

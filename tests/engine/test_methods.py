@@ -144,6 +144,12 @@ def test_method_runs_end_to_end_at_the_test_preset(composer, host, method, tmp_p
     assert metrics["components"]["tracker"]["name"] == "tto"
     # What the host allocator setting did is part of the run's record.
     assert metrics["runtime"]["host_allocator"].startswith(("glibc malloc tuned", "system ("))
+    # So is the precision that trained (preset=test leaves train.precision at auto) and why.
+    precision = metrics["runtime"]["precision"]
+    assert precision["requested"] == "auto"
+    assert precision["ran"] in ("32-true", "bf16-mixed")
+    assert precision["reason"].startswith("auto: ")
+    assert precision["probe"]["fp32_gflops"] > 0
     assert (tmp_path / method / "checkpoints" / "last.ckpt").is_file()
     assert result is None or 0.0 <= result <= 1.0
     assert "train" in metrics["timing"]
