@@ -262,6 +262,9 @@ def format_summary(metrics: dict[str, Any], run_dir: Path) -> str:
     lines.append(f"  components: {ran}")
     for line in metrics.get("substitutions", []):
         lines.append(f"  SUBSTITUTED: {line}")
+    precision = (metrics.get("runtime") or {}).get("precision")
+    if precision:
+        lines.append(f"  precision: {precision['ran']} ({precision['reason']})")
     groups = [g for g in ("tools", "tissue", "all") if metrics.get(g)]
     if groups:
         header = f"  {'group':<8}" + "".join(f"{_short(m):>10}" for m in TABLE_METRICS)

@@ -150,6 +150,9 @@ def test_method_runs_end_to_end_at_the_test_preset(composer, host, method, tmp_p
     assert precision["ran"] in ("32-true", "bf16-mixed")
     assert precision["reason"].startswith("auto: ")
     assert precision["probe"]["fp32_gflops"] > 0
+    from tapkit.pipeline import format_summary
+
+    assert f"precision: {precision['ran']} (auto: " in format_summary(metrics, tmp_path)
     assert (tmp_path / method / "checkpoints" / "last.ckpt").is_file()
     assert result is None or 0.0 <= result <= 1.0
     assert "train" in metrics["timing"]
