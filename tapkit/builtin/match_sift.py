@@ -26,6 +26,8 @@ Example:
 
 from __future__ import annotations
 
+import hashlib
+from collections import OrderedDict
 from typing import Any
 
 import cv2
@@ -95,16 +97,35 @@ class SIFTMatcher(Matcher):
         device: unused (OpenCV SIFT runs on the CPU); kept for the common signature.
     """
 
+    #: Frames whose features are kept (an LRU): preprocessing matches each frame against many
+    #: others, so detecting once per frame instead of twice per pair cuts the matching stage
+    #: ~10x (300 pairs of a 40-frame clip: 80 detections instead of 600).
+    FEATURE_CACHE_FRAMES = 256
+
     def __init__(self, config: SIFTConfig, device: str = "cpu") -> None:
         super().__init__(config, device)
         self._sift = cv2.SIFT_create(
             nfeatures=int(config.max_features), contrastThreshold=float(config.contrast_threshold)
         )
         self._bf = cv2.BFMatcher(cv2.NORM_L2)
+        self._features: OrderedDict[bytes, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
 
     def _detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        keypoints, descriptors = self._sift.detectAndCompute(_gray(image), None)
+        """Keypoints float32 [M, 2] (x, y) and descriptors float32 [M, 128] (None when there
+        are none) of an RGB frame; cached by the frame's content (a digest of its gray pixels
+        and shape), so the same frame is never detected twice."""
+        gray = _gray(image)
+        key = hashlib.blake2b(gray.tobytes(), digest_size=16,
+                              person=str(gray.shape).encode()[:16]).digest()
+        found = self._features.get(key)
+        if found is not None:
+            self._features.move_to_end(key)
+            return found
+        keypoints, descriptors = self._sift.detectAndCompute(gray, None)
         xy = np.array([kp.pt for kp in keypoints], np.float32).reshape(-1, 2)
+        self._features[key] = (xy, descriptors)
+        if len(self._features) > self.FEATURE_CACHE_FRAMES:
+            self._features.popitem(last=False)
         return xy, descriptors
 
     def __call__(self, image_i: np.ndarray, image_j: np.ndarray) -> Matches:

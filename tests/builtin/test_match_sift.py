@@ -85,3 +85,31 @@ class TestLocalMotionConsistency:
         xy_i = np.concatenate([tissue, tool]).astype(np.float32)
         xy_j = np.concatenate([tissue + 1.0, tool + 25.0]).astype(np.float32)
         assert local_motion_consistent(xy_i, xy_j, 8, 12.0).all()
+
+
+class TestFeatureCache:
+    def test_each_frame_is_detected_once_and_matches_are_unchanged(self, monkeypatch):
+        a, b, _ = textured_pair(96, 128, shift=(5.0, 3.0))
+        c, _, _ = textured_pair(96, 128, shift=(2.0, 1.0), seed=3)
+        fresh = [SIFTMatcher(SIFTConfig())(x, y) for x, y in ((a, b), (a, c), (b, c))]
+        matcher = SIFTMatcher(SIFTConfig())
+        calls = []
+        original = matcher._sift.detectAndCompute
+        monkeypatch.setattr(matcher, "_sift", type("Counting", (), {
+            "detectAndCompute": lambda self, *args: calls.append(1) or original(*args)})())
+        cached = [matcher(x, y) for x, y in ((a, b), (a, c), (b, c))]
+        assert len(calls) == 3  # three frames, not six detections
+        for one, two in zip(fresh, cached):
+            np.testing.assert_array_equal(one.xy_i, two.xy_i)
+            np.testing.assert_array_equal(one.xy_j, two.xy_j)
+            np.testing.assert_array_equal(one.score, two.score)
+
+    def test_a_changed_frame_is_detected_again(self):
+        a, b, _ = textured_pair(96, 128, shift=(5.0, 3.0))
+        matcher = SIFTMatcher(SIFTConfig())
+        matcher(a, b)
+        edited = a.copy()
+        edited[:48] = 255 - edited[:48]
+        assert len(matcher._features) == 2
+        matcher(edited, b)
+        assert len(matcher._features) == 3
