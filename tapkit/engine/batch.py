@@ -68,6 +68,9 @@ class PairOutputs:
         samples_j: float [B, N, K, 3], every ray sample mapped to frame j.
         canonical: float [B, N, K, 3], every ray sample in the canonical volume.
         rgb: float [B, N, 3], rendered colour of frame i at ``xy_i``.
+        corr_index: long [B, N, M] or None: with ``render.correspondence_samples`` = M < K,
+            the samples of each ray that were mapped to frame j (``samples_j`` is then
+            [B, N, M, 3], those samples only); None when every sample was.
     """
 
     xy_j: torch.Tensor
@@ -79,3 +82,4 @@ class PairOutputs:
     samples_j: torch.Tensor
     canonical: torch.Tensor
     rgb: torch.Tensor
+    corr_index: torch.Tensor | None = None

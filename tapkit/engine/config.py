@@ -37,6 +37,11 @@ class RenderConfig:
     max_weight_inference: bool = True  # inference takes the max-weight sample (reference)
     occlusion_epsilon: float | None = None  # depth margin of the occlusion test (null:
     #                                        the reference's 1.1 * depth range / K)
+    correspondence_samples: int | None = None  # training: map only each ray's M highest-
+    #     weight samples to frame j (null: all K, the reference). Density and colour still
+    #     see all K; the M carry the ray's whole weight. Mapping to frame j is ~40 % of a step
+    #     (engine/forward.py); with K=16, M=4 a step costs about what K=8 does while the tool
+    #     layer keeps its 8 depth samples.
 
 
 @dataclass

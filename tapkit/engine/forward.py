@@ -81,10 +81,8 @@ def forward_pairs(
 
     canonical = model.to_canonical(flat_i, batch.frames_i)
     colour, sigma = model.canonical_field(canonical)
-    samples_j = model.from_canonical(canonical, batch.frames_j)
 
     canonical = canonical.reshape(num_pairs, num_points, k, 3)
-    samples_j = samples_j.reshape(num_pairs, num_points, k, 3)
     colour = colour.reshape(num_pairs, num_points, k, 3)
     sigma = sigma.reshape(num_pairs, num_points, k)
 
@@ -93,6 +91,18 @@ def forward_pairs(
     )
     rgb = R.composite(weights, colour.to(weights.dtype))
 
+    top = render.correspondence_samples
+    if top is not None and 0 < int(top) < k:
+        if layer is not None and layer_split is None:
+            raise ValueError("forward_pairs: layer needs layer_split")
+        return _top_sample_correspondence(
+            model, batch, render, int(top), depths, samples_i, canonical, weights, rgb,
+            None if layer is None else R.layer_samples(depths, layer, layer_split),
+        )
+
+    samples_j = model.from_canonical(
+        canonical.reshape(num_pairs, num_points * k, 3), batch.frames_j
+    ).reshape(num_pairs, num_points, k, 3)
     depth_j = samples_j[..., 2]
     in_depth = (depth_j >= render.min_depth) & (depth_j <= render.max_depth)
     weights = weights * in_depth.to(weights.dtype)
@@ -117,4 +127,71 @@ def forward_pairs(
         samples_j=samples_j,
         canonical=canonical,
         rgb=rgb,
+    )
+
+
+def _gather_samples(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """values [B, N, K, C] at index long [B, N, M] along K: [B, N, M, C]."""
+    return values.gather(2, index[..., None].expand(*index.shape, values.shape[-1]))
+
+
+def _top_sample_correspondence(
+    model: DeformationModel,
+    batch: PairBatch,
+    render: RenderConfig,
+    top: int,
+    depths: torch.Tensor,
+    samples_i: torch.Tensor,
+    canonical: torch.Tensor,
+    weights: torch.Tensor,
+    rgb: torch.Tensor,
+    keep: torch.Tensor | None,
+) -> PairOutputs:
+    """Steps 3-4 of :func:`forward_pairs` on each ray's ``top`` highest-weight samples.
+
+    Once the density has peaked, nearly all of a ray's weight sits on a few samples; the
+    others move the composited point by a fraction of their tiny weight. So only the M
+    samples with the largest correspondence weight (the point's own layer's, with
+    ``keep``) are mapped to frame j, and they are rescaled to carry the ray's whole
+    correspondence weight, as :func:`~tapkit.engine.render.restrict_to_layer` does for a
+    layer: ``x_j = sum_top w_k x_j,k * sum_all w / sum_top w``. The sample choice is
+    detached; the weights keep their gradient, the rescaling included, so every sample's
+    density still learns from the flow. Where M samples do not hold the weight (early in
+    training, a diffuse ray) this is an approximation: ``render.correspondence_samples``
+    null keeps the exact sum.
+
+    Shapes as in :func:`forward_pairs`: depths / weights [B, N, K], samples_i and canonical
+    [B, N, K, 3], keep bool [B, N, K] or None. The returned ``samples_j`` is [B, N, M, 3]
+    (the mapped samples only), ``corr_index`` [B, N, M] says which they are.
+    """
+    num_pairs, num_points, _ = weights.shape
+    height, width = batch.height, batch.width
+    corr = weights if keep is None else R.restrict_to_layer(weights, keep)
+    index = corr.detach().topk(top, dim=-1).indices.sort(dim=-1).values  # depth order
+    samples_j = model.from_canonical(
+        _gather_samples(canonical, index).reshape(num_pairs, num_points * top, 3),
+        batch.frames_j,
+    ).reshape(num_pairs, num_points, top, 3)
+    depth_j = samples_j[..., 2]
+    in_depth = ((depth_j >= render.min_depth) & (depth_j <= render.max_depth)).to(corr.dtype)
+    chosen = corr.gather(2, index)
+    scale = corr.sum(dim=-1, keepdim=True) / chosen.sum(dim=-1, keepdim=True).clamp_min(1e-10)
+    corr_top = chosen * in_depth * scale
+    x_j = R.composite(corr_top, samples_j, renormalize=render.renormalize)
+    x_i = R.composite(corr_top, _gather_samples(samples_i, index), renormalize=render.renormalize)
+    xy_j, _ = R.project(x_j, height, width)
+    # The distortion loss sees every sample's weight; the ones mapped out of the depth range
+    # get 0 there, as in the full pass (the others are not known to leave it).
+    masked = weights.scatter(2, index, weights.gather(2, index) * in_depth)
+    return PairOutputs(
+        xy_j=xy_j,
+        x_i=x_i,
+        x_j=x_j,
+        in_range=R.in_frame(xy_j, height, width),
+        depths=depths,
+        weights=masked,
+        samples_j=samples_j,
+        canonical=canonical,
+        rgb=rgb,
+        corr_index=index,
     )

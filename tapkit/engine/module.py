@@ -132,10 +132,14 @@ class TTOModule(L.LightningModule):
             terms["distortion"] = Lo.distortion_loss(out.depths, out.weights)
         if weights["scene_flow"]:
             m = min(c.scene_flow_points, batch.xy_i.shape[1])
-            samples_i = lift(batch.xy_i[:, :m], out.depths[:, :m], batch.height, batch.width)
+            depths, canonical = out.depths[:, :m], out.canonical[:, :m]
+            if out.corr_index is not None:  # only the samples that carry the correspondence
+                index = out.corr_index[:, :m]
+                depths = depths.gather(2, index)
+                canonical = canonical.gather(2, index[..., None].expand(*index.shape, 3))
+            samples_i = lift(batch.xy_i[:, :m], depths, batch.height, batch.width)
             terms["scene_flow"] = Lo.scene_flow_smoothness(
-                self.model, out.canonical[:, :m], samples_i, batch.frames_i,
-                self.model.num_frames, drop,
+                self.model, canonical, samples_i, batch.frames_i, self.model.num_frames, drop,
             )
         if weights["sphere"]:
             terms["sphere"] = Lo.sphere_loss(out.canonical)

@@ -231,3 +231,89 @@ class TestLayeredCorrespondence:
         torch.testing.assert_close(out.weights, plain.weights)
         with pytest.raises(ValueError, match="layer_split"):
             forward_pairs(model, batch, render, stratified=False, layer=layer)
+
+
+class _PeakedDensity(_ShiftDepth):
+    """_ShiftDepth with a density that is high only in a thin shell around depth ``peak``
+    (in canonical depth for frame 0): nearly every ray's weight sits on one or two samples."""
+
+    def __init__(self, peak: float = 0.9) -> None:
+        super().__init__()
+        self.peak = peak
+
+    def canonical_field(self, x):
+        colour = (x[..., 2:3] / 10).expand(*x.shape[:-1], 3)
+        return colour, 60.0 * torch.exp(-((x[..., 2] - self.peak) / 0.08) ** 2)
+
+
+class TestTopSampleCorrespondence:
+    """render.correspondence_samples = M: only each ray's M heaviest samples go to frame j."""
+
+    def test_a_peaked_ray_gives_the_full_passs_correspondence(self):
+        model, batch = _PeakedDensity(), make_batch(b=2, n=12)
+        batch.frames_i, batch.frames_j = torch.tensor([0, 0]), torch.tensor([0, 0])
+        full = forward_pairs(model, batch, RenderConfig(samples_per_ray=16), stratified=False)
+        top = forward_pairs(model, batch, RenderConfig(samples_per_ray=16,
+                                                       correspondence_samples=3), False)
+        assert top.samples_j.shape == (2, 12, 3, 3) and top.corr_index.shape == (2, 12, 3)
+        torch.testing.assert_close(top.xy_j, full.xy_j, rtol=0, atol=1e-3)
+        torch.testing.assert_close(top.x_j[..., 2], full.x_j[..., 2], rtol=0, atol=2e-3)
+        # Colour, the weights of the distortion loss, and the canonical samples stay whole.
+        torch.testing.assert_close(top.rgb, full.rgb)
+        torch.testing.assert_close(top.weights, full.weights)
+        assert top.canonical.shape == full.canonical.shape
+        assert full.corr_index is None
+
+    def test_the_chosen_samples_are_the_heaviest(self):
+        model, batch = _PeakedDensity(), make_batch(b=1, n=5)
+        batch.frames_i = batch.frames_j = torch.tensor([0])
+        out = forward_pairs(model, batch, RenderConfig(samples_per_ray=16,
+                                                       correspondence_samples=2), False)
+        heaviest = out.weights.topk(2, dim=-1).indices.sort(dim=-1).values
+        torch.testing.assert_close(out.corr_index, heaviest)
+
+    def test_the_chosen_samples_carry_the_rays_weight_and_its_gradient(self):
+        # A diffuse ray (density 1 everywhere): the M samples are rescaled to the whole ray's
+        # weight, so with renormalisation off the composite keeps the full pass's scale, and
+        # every sample's density gets a gradient through that rescaling.
+        model, batch = _ShiftDepth(), make_batch(b=1, n=4)
+        batch.frames_i = batch.frames_j = torch.tensor([1])
+        sigma = torch.ones(16, requires_grad=True)
+        # The field sees [B, N * K, 3]: sample k of every ray gets sigma[k].
+        model.canonical_field = lambda x: ((x[..., 2:3] / 10).expand(*x.shape[:-1], 3),
+                                           sigma.repeat(x.shape[1] // 16)[None])
+        render = RenderConfig(samples_per_ray=16, correspondence_samples=4)
+        out = forward_pairs(model, batch, render, stratified=False)
+        full = forward_pairs(model, batch, RenderConfig(samples_per_ray=16), False)
+        total = full.weights.sum(-1)
+        composite_weight = out.x_i[..., 0] / R.normalize_coords(batch.xy_i, H, W)[..., 0]
+        torch.testing.assert_close(composite_weight, total.detach(), rtol=1e-4, atol=1e-5)
+        out.x_j.sum().backward()
+        assert (sigma.grad.abs() > 0).all()
+
+    def test_layers_choose_within_their_own_layer(self):
+        model, batch = _PeakedDensity(peak=1.5), make_batch(b=1, n=4)
+        batch.frames_i = batch.frames_j = torch.tensor([0])
+        layer = torch.tensor([[1, 1, -1, -1]])
+        render = RenderConfig(samples_per_ray=16, correspondence_samples=3)
+        out = forward_pairs(model, batch, render, False, layer=layer, layer_split=1.0)
+        chosen = out.depths.gather(2, out.corr_index)
+        assert (chosen[0, :2] <= 1.0).all() and (chosen[0, 2:] >= 1.0).all()
+
+    def test_a_training_step_with_every_loss_runs_and_is_finite(self, test_train, test_loss):
+        from dataclasses import replace
+
+        from tapkit.engine.module import TTOModule
+
+        model = tiny_model()
+        render = RenderConfig(samples_per_ray=8, correspondence_samples=3)
+        loss = replace(test_loss, scene_flow=20.0, scene_flow_points=4)
+        module = TTOModule(model, None, test_train, loss, render)
+        batch = make_batch()
+        out = forward_pairs(model, batch, render, stratified=True)
+        terms = module.losses(batch, out, module.weights(test_train.steps))
+        assert "scene_flow" in terms and "depth_range" in terms
+        total = sum(terms.values())
+        total.backward()
+        assert torch.isfinite(total)
+        assert all(p.grad is None or torch.isfinite(p.grad).all() for p in model.parameters())
