@@ -6,7 +6,7 @@ component classes live in their own modules and are imported when a run builds t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from tapkit.components.base import ComponentConfig
 
@@ -122,6 +122,25 @@ class FlowChainConfig(ComponentConfig):
     reacquire: bool = True  # keep chaining through short occlusions at the predicted position
     batch_pairs: int = 8  # frame pairs per flow-supervisor call
     backward: bool = True  # also track to frames before the query frame
+
+
+@dataclass
+class MFTConfig(ComponentConfig):
+    """MFT (Neoral et al., WACV 2024) over any flow component, with weight-free uncertainty and
+    occlusion from the forward-backward check (tapkit.trackers.mft)."""
+
+    name: str = "mft"
+    deltas: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32])  # frame gaps of the
+    #   reference frames t - delta each frame's candidates start from; must include 1
+    from_query: bool = True  # also a candidate by direct flow from the query frame (MFT's
+    #   "delta = infinity"): costs 2 (T - 1) flows per distinct query frame
+    occlusion_threshold: float = 3.0  # px: a step whose forward-backward error is above this
+    relative_threshold: float = 0.05  # ... plus this fraction of |f| + |b| is occluded
+    step_variance: float = 1.0  # px^2: variance every flow step adds besides the squared
+    #   forward-backward error, so that of equally consistent chains the shortest wins
+    uncertainty_threshold: float | None = None  # px: report a point occluded where the standard
+    #   deviation of its chosen chain exceeds this (null: never)
+    batch_pairs: int = 8  # ordered pairs per flow-supervisor call
 
 
 @dataclass

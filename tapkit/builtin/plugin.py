@@ -29,5 +29,7 @@ def tapkit_register_components(registry) -> None:
     add("rigidity", "none", c.NoRigidityConfig, None, "no rigidity prior")
     add("tracker", "flow_chain", c.FlowChainConfig, "tapkit.trackers.flow_chain.FlowChainTracker",
         "chained optical flow with a forward-backward occlusion test")
+    add("tracker", "mft", c.MFTConfig, "tapkit.trackers.mft.MFTTracker",
+        "MFT: best of flows from reference frames t - 1, 2, 4 ... by forward-backward error")
     add("tracker", "tto", c.TTOConfig, "tapkit.engine.tracker.TTOTracker",
         "test-time optimisation of a quasi-3-D canonical volume (OmniMotion, SurgMotion)")

@@ -506,3 +506,38 @@ def _match_stage(
         dropped,
     )
     return match_dir, len(todo)
+
+
+def direct_flows(
+    frames: np.ndarray,
+    flow: FlowSupervisor,
+    pairs: Iterable[Pair],
+    store: c.FlowCache,
+    config: PreprocessConfig,
+    progress: bool = True,
+) -> int:
+    """Compute into ``store`` the direct flows of arbitrary ordered pairs, skipping stored ones.
+
+    For a tracker that needs pairs outside a schedule (MFT's query-frame pairs): the same
+    batching, cycle check and atomic per-pair files as the direct stage of :func:`preprocess`.
+    Each pair is computed in both directions (the cycle check needs both).
+
+    Args:
+        frames: uint8 [T, H, W, 3].
+        flow: the flow supervisor.
+        pairs: ordered (i, j) frame pairs; pairs with i == j are ignored.
+        store: the folder the pair files go to.
+        config: ``batch_pairs`` and the cycle-check thresholds.
+        progress: as for :func:`preprocess`.
+
+    Returns:
+        The number of pair files written (0 when all were stored).
+    """
+    wanted = {(int(i), int(j)) for i, j in pairs if int(i) != int(j)}
+    wanted |= {(j, i) for i, j in wanted}
+    longest = max((abs(i - j) for i, j in wanted), default=0)
+    schedule = FlowSchedule(len(frames), longest, tuple(sorted(wanted)), ())
+    written, _ = _direct_stage(
+        np.ascontiguousarray(frames), flow, schedule, store, config, progress
+    )
+    return written

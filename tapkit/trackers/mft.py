@@ -1,0 +1,251 @@
+"""MFT: long-term tracking by the best of several flow chains (Neoral et al., WACV 2024).
+
+For every frame t and every query, MFT has one candidate position per reference frame
+r = t - delta (delta in ``deltas``, 1, 2, 4, 8, ... by default, plus the query frame itself):
+the track already chosen at r, moved by the flow r -> t. Each candidate carries the occlusion
+and uncertainty accumulated along its chain; MFT keeps, per point, the candidate of lowest
+uncertainty among those not occluded. A point hidden for a few frames is thus re-acquired when
+it reappears, from a reference frame before the occlusion, where a plain chain of adjacent
+flows (flow_chain) has drifted with the occluder.
+
+The original learns occlusion and uncertainty heads on RAFT. tapkit has no such weights, so
+both come from the flow itself, for any ``flow`` component:
+
+- a step r -> t at point p, with f = f_rt(p) and b = f_tr(p + f), is **occluded** when
+  ``|f + b| > occlusion_threshold + relative_threshold * (|f| + |b|)`` (flow_chain's test) or
+  p + f leaves the frame; a chain is occluded when any of its steps is (the occlusion score, the
+  ratio of error to allowance, accumulates as a maximum; above 1 is occluded);
+- its **uncertainty** is a variance in px^2: ``|f + b|^2 + step_variance`` per step, summed
+  along the chain, as MFT sums its predicted variances.
+
+The tracker sweeps forwards from each query's frame to the end, then backwards to the start,
+all queries at once. Flows come from the preprocessing cache: a ``window`` schedule with
+``deltas`` as its intervals, no chaining (the 2 sum_d (T - d) pairs with d in ``deltas``, so
+O(T x |deltas|)), plus the query-frame pairs (2 (T - 1) per distinct query frame) in the
+``query/`` folder beside it. A rerun on the same clip and flow component computes nothing.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable
+
+import numpy as np
+
+from tapkit.builtin.config import MFTConfig
+from tapkit.components.tracker import Tracker
+from tapkit.errors import ConfigError
+from tapkit.trackers.flow_chain import sample_flow
+from tapkit.types import Queries, Tracks
+
+log = logging.getLogger(__name__)
+
+#: ``pair_flow(i, j)`` -> float32 [H, W, 2], the (dx, dy) flow from frame i to frame j.
+PairFlow = Callable[[int, int], np.ndarray]
+
+#: Added to the uncertainty of occluded candidates: any visible candidate beats them.
+_OCCLUDED_PENALTY = 1e12
+
+
+def needed_pairs(query_frames: np.ndarray, num_frames: int, config: MFTConfig) -> set[tuple[int, int]]:
+    """The ordered frame pairs the two sweeps read.
+
+    Args:
+        query_frames: int [N], each query's frame.
+        num_frames: T.
+        config: ``deltas`` and ``from_query``.
+
+    Returns:
+        (i, j) pairs: both directions of every |i - j| in ``deltas`` (below T), and, with
+        ``from_query``, of every (query frame, t).
+    """
+    pairs = {
+        (i, i + d) for d in config.deltas for i in range(num_frames - d)
+    }
+    if config.from_query:
+        for q in np.unique(query_frames).tolist():
+            pairs |= {(q, t) for t in range(num_frames) if t != q}
+    return pairs | {(j, i) for i, j in pairs}
+
+
+def _step(
+    xy: np.ndarray, flow_rt: np.ndarray, flow_tr: np.ndarray, size: tuple[int, int],
+    config: MFTConfig,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One flow step r -> t from positions ``xy`` [K, 2] (x, y) of frame r.
+
+    Returns:
+        positions [K, 2] in frame t, the step's variance [K] (px^2) and its occlusion score [K]
+        (error over allowance; at least 2 where the point leaves the frame).
+    """
+    width, height = size
+    f = sample_flow(flow_rt, xy)
+    moved = xy + f
+    b = sample_flow(flow_tr, moved)
+    error = np.hypot(*(f + b).T)
+    allowed = config.occlusion_threshold + config.relative_threshold * (
+        np.hypot(*f.T) + np.hypot(*b.T)
+    )
+    score = error / allowed
+    outside = (moved[:, 0] < -0.5) | (moved[:, 0] > width - 0.5)
+    outside |= (moved[:, 1] < -0.5) | (moved[:, 1] > height - 0.5)
+    score = np.where(outside, np.maximum(score, 2.0), score)
+    return moved, error**2 + config.step_variance, score
+
+
+def sweep(
+    query_t: np.ndarray,
+    xy: np.ndarray,
+    variance: np.ndarray,
+    score: np.ndarray,
+    pair_flow: PairFlow,
+    size: tuple[int, int],
+    config: MFTConfig,
+    step: int,
+) -> None:
+    """Fill the frames after (``step=1``) or before (``step=-1``) each query's frame, in place.
+
+    Args:
+        query_t: int [N], the query frames.
+        xy: float32 [N, T, 2] (x, y) positions; read at each query frame, written after it.
+        variance: float32 [N, T], accumulated variance (px^2), likewise.
+        score: float32 [N, T], accumulated occlusion score, likewise.
+        pair_flow: the flows.
+        size: (width, height).
+        config: deltas, thresholds.
+        step: the sweep direction.
+    """
+    num_frames = xy.shape[1]
+    deltas = sorted({int(d) for d in config.deltas})
+    frames = range(num_frames) if step > 0 else range(num_frames - 1, -1, -1)
+    for t in frames:
+        active = step * (t - query_t) > 0
+        if not active.any():
+            continue
+        # References: t - step * delta, and each active query frame not already among them.
+        references = [t - step * d for d in deltas if 0 <= t - step * d < num_frames]
+        if config.from_query:
+            references += sorted(set(query_t[active].tolist()) - set(references))
+        best_key = np.full(len(query_t), np.inf)
+        for r in references:
+            # A reference serves the points tracked there already: their query frame is r or
+            # before it in the sweep's order.
+            rows = np.flatnonzero(active & (step * (r - query_t) >= 0))
+            if len(rows) == 0:
+                continue
+            moved, step_var, step_score = _step(
+                xy[rows, r], pair_flow(r, t), pair_flow(t, r), size, config
+            )
+            cand_var = variance[rows, r] + step_var
+            cand_score = np.maximum(score[rows, r], step_score)
+            key = cand_var + np.where(cand_score > 1.0, _OCCLUDED_PENALTY, 0.0)
+            better = key < best_key[rows]
+            chosen = rows[better]
+            best_key[chosen] = key[better]
+            xy[chosen, t] = moved[better]
+            variance[chosen, t] = cand_var[better]
+            score[chosen, t] = cand_score[better]
+
+
+class MFTTracker(Tracker):
+    """Tracker ``mft``: per frame, the least uncertain of the chains from t - 1, 2, 4, ...
+
+    Args:
+        config: :class:`~tapkit.builtin.config.MFTConfig`.
+
+    Raises:
+        ConfigError: ``deltas`` empty, not positive or without 1; a threshold not positive.
+    """
+
+    def __init__(self, config: MFTConfig) -> None:
+        super().__init__(config)
+        deltas = list(config.deltas)
+        if not deltas or any(int(d) != d or d < 1 for d in deltas) or 1 not in deltas:
+            raise ConfigError(
+                f"tracker.deltas={deltas}: must be positive integers including 1",
+                hint="e.g. tracker.deltas=[1,2,4,8,16,32] (1 is the frame-to-frame step every "
+                "chain can fall back on)",
+            )
+        for key in ("occlusion_threshold", "batch_pairs"):
+            if not getattr(config, key) > 0:
+                raise ConfigError(f"tracker.{key}={getattr(config, key)}: must be positive")
+        for key in ("relative_threshold", "step_variance"):
+            if getattr(config, key) < 0:
+                raise ConfigError(f"tracker.{key}={getattr(config, key)}: must be >= 0")
+        threshold = config.uncertainty_threshold
+        if threshold is not None and not threshold > 0:
+            raise ConfigError(
+                f"tracker.uncertainty_threshold={threshold}: must be positive",
+                hint="or null to report occlusion from the forward-backward check alone",
+            )
+
+    def describe(self) -> dict:
+        return dataclasses.asdict(self.config)
+
+    def track(self, context, queries: Queries) -> Tracks:
+        from tapkit.preprocess import PreprocessConfig, preprocess
+        from tapkit.preprocess.cache import FlowCache
+        from tapkit.preprocess.stage import direct_flows
+
+        clip = context.clip
+        frames = np.asarray(clip.frames)
+        num_frames, height, width = frames.shape[:3]
+        flow = context.build("flow")
+        progress = bool(context.cfg.get("progress", True))
+        # The schedule's pairs are the deltas' (no chaining, no matcher, no masks); every other
+        # preprocessing field keeps its default, so the cache key depends on nothing else.
+        config = PreprocessConfig(
+            schedule="window",
+            window_intervals=sorted({int(d) for d in self.config.deltas}),
+            max_interval=max(int(d) for d in self.config.deltas),
+            chain=False,
+            batch_pairs=int(self.config.batch_pairs),
+        )
+        with context.timer.stage("preprocess"):
+            supervision = preprocess(clip, flow, None, None, config, context.cache_dir, progress)
+            query_store = FlowCache(supervision.cache_dir / "query", height, width)
+            extra = [
+                pair
+                for pair in needed_pairs(queries.t, num_frames, self.config)
+                if not supervision.has_flow(*pair)
+            ]
+            written = direct_flows(frames, flow, extra, query_store, config, progress)
+            log.info("mft: %d query-frame flow pairs (%d computed)", len(extra), written)
+
+        def pair_flow(i: int, j: int) -> np.ndarray:
+            if supervision.has_flow(i, j):
+                return supervision.flow(i, j).flow
+            return query_store.read_direct(i, j).flow
+
+        return self.track_with_flows(queries, pair_flow, num_frames, (width, height))
+
+    def track_with_flows(
+        self, queries: Queries, pair_flow: PairFlow, num_frames: int, size: tuple[int, int]
+    ) -> Tracks:
+        """Track from a flow lookup.
+
+        Args:
+            queries: N points, (t, xy) in pixels.
+            pair_flow: ``pair_flow(i, j)`` -> float32 [H, W, 2] flow i -> j, for the pairs of
+                :func:`needed_pairs`.
+            num_frames: T.
+            size: (width, height).
+
+        Returns:
+            Tracks [N, T]; ``occlusion_score`` above 1 is occluded.
+        """
+        count = len(queries)
+        query_t = np.asarray(queries.t, np.int64)
+        xy = np.zeros((count, num_frames, 2), np.float32)
+        variance = np.zeros((count, num_frames), np.float32)
+        score = np.zeros((count, num_frames), np.float32)
+        xy[np.arange(count), query_t] = queries.xy
+        for step in (1, -1):
+            sweep(query_t, xy, variance, score, pair_flow, size, self.config, step)
+        threshold = self.config.uncertainty_threshold
+        if threshold is not None:
+            # An uncertain chain scores just above 1: occluded, but ranked below a failed check.
+            uncertain = np.sqrt(variance) > threshold
+            score = np.where(uncertain, np.maximum(score, 1.0 + 1e-3), score).astype(np.float32)
+        return Tracks(xy=xy, occluded=score > 1.0, occlusion_score=score)
