@@ -138,6 +138,12 @@ class MFTConfig(ComponentConfig):
     relative_threshold: float = 0.05  # ... plus this fraction of |f| + |b| is occluded
     step_variance: float = 1.0  # px^2: variance every flow step adds besides the squared
     #   forward-backward error, so that of equally consistent chains the shortest wins
+    appearance_threshold: float | None = 0.5  # a step is also occluded where the zero-mean
+    #   normalised cross-correlation of grey patches at both ends is below this (null: off);
+    #   it catches flows that are wrong in both directions alike, which the cycle check passes
+    appearance_patch: int = 7  # side of the square patches compared, px (odd)
+    appearance_flat_std: float = 0.02  # patches with a grey std (in [0, 1]) under this carry no
+    #   evidence: a step between two flat patches passes the appearance check
     uncertainty_threshold: float | None = None  # px: report a point occluded where the standard
     #   deviation of its chosen chain exceeds this (null: never)
     batch_pairs: int = 8  # ordered pairs per flow-supervisor call

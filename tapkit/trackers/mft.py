@@ -31,6 +31,7 @@ import dataclasses
 import logging
 from collections.abc import Callable
 
+import cv2
 import numpy as np
 
 from tapkit.builtin.config import MFTConfig
@@ -69,11 +70,46 @@ def needed_pairs(query_frames: np.ndarray, num_frames: int, config: MFTConfig) -
     return pairs | {(j, i) for i, j in pairs}
 
 
+def patch_similarity(
+    gray_a: np.ndarray, xy_a: np.ndarray, gray_b: np.ndarray, xy_b: np.ndarray,
+    config: MFTConfig,
+) -> np.ndarray:
+    """Zero-mean normalised cross-correlation of square grey patches at matching points.
+
+    Args:
+        gray_a: float32 [H, W], grey levels in [0, 1].
+        xy_a: float [K, 2] (x, y) patch centres in ``gray_a``.
+        gray_b: float32 [H, W].
+        xy_b: float [K, 2] in ``gray_b``.
+        config: ``appearance_patch`` and ``appearance_flat_std``.
+
+    Returns:
+        float32 [K] in [-1, 1]; 1 where both patches are flat (no evidence either way).
+    """
+    half = config.appearance_patch // 2
+    offsets = np.stack(np.meshgrid(np.arange(-half, half + 1), np.arange(-half, half + 1)), -1)
+    offsets = offsets.reshape(-1, 2).astype(np.float32)  # [P, 2]
+
+    def patches(gray: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        where = (xy[:, None, :] + offsets[None]).astype(np.float32)  # [K, P, 2]
+        values = cv2.remap(gray, where[..., 0], where[..., 1], cv2.INTER_LINEAR,
+                           borderMode=cv2.BORDER_REPLICATE)
+        return values - values.mean(axis=1, keepdims=True)
+
+    a, b = patches(gray_a, xy_a), patches(gray_b, xy_b)
+    var_a, var_b = (a * a).mean(axis=1), (b * b).mean(axis=1)
+    flat = float(config.appearance_flat_std) ** 2
+    zncc = (a * b).mean(axis=1) / np.sqrt(np.maximum(var_a, flat) * np.maximum(var_b, flat))
+    return np.where((var_a < flat) & (var_b < flat), 1.0, zncc).astype(np.float32)
+
+
 def _step(
     xy: np.ndarray, flow_rt: np.ndarray, flow_tr: np.ndarray, size: tuple[int, int],
-    config: MFTConfig,
+    config: MFTConfig, gray: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One flow step r -> t from positions ``xy`` [K, 2] (x, y) of frame r.
+
+    ``gray``: frames r and t, float32 [H, W] in [0, 1], for the appearance check (None: off).
 
     Returns:
         positions [K, 2] in frame t, the step's variance [K] (px^2) and its occlusion score [K]
@@ -90,6 +126,10 @@ def _step(
     score = error / allowed
     outside = (moved[:, 0] < -0.5) | (moved[:, 0] > width - 0.5)
     outside |= (moved[:, 1] < -0.5) | (moved[:, 1] > height - 0.5)
+    if gray is not None and config.appearance_threshold is not None:
+        # Scored like the cycle check: 1 at the threshold, so above 1 is occluded.
+        similarity = patch_similarity(gray[0], xy, gray[1], moved, config)
+        score = np.maximum(score, (1.0 - similarity) / (1.0 - config.appearance_threshold))
     score = np.where(outside, np.maximum(score, 2.0), score)
     return moved, error**2 + config.step_variance, score
 
@@ -103,6 +143,7 @@ def sweep(
     size: tuple[int, int],
     config: MFTConfig,
     step: int,
+    gray: np.ndarray | None = None,
 ) -> None:
     """Fill the frames after (``step=1``) or before (``step=-1``) each query's frame, in place.
 
@@ -115,6 +156,7 @@ def sweep(
         size: (width, height).
         config: deltas, thresholds.
         step: the sweep direction.
+        gray: float32 [T, H, W] grey frames in [0, 1] for the appearance check, or None.
     """
     num_frames = xy.shape[1]
     deltas = sorted({int(d) for d in config.deltas})
@@ -128,14 +170,24 @@ def sweep(
         if config.from_query:
             references += sorted(set(query_t[active].tolist()) - set(references))
         best_key = np.full(len(query_t), np.inf)
+        # A flow cannot point out of the image, so once the track has left the view a far
+        # reference would bring it back at a wrong place in view: only the chain from the
+        # previous frame may (the flow sampled at the border carries it back in).
+        previous = xy[:, t - step]
+        gone = (previous[:, 0] < -0.5) | (previous[:, 0] > size[0] - 0.5)
+        gone |= (previous[:, 1] < -0.5) | (previous[:, 1] > size[1] - 0.5)
         for r in references:
             # A reference serves the points tracked there already: their query frame is r or
             # before it in the sweep's order.
-            rows = np.flatnonzero(active & (step * (r - query_t) >= 0))
+            serves = active & (step * (r - query_t) >= 0)
+            if r != t - step:
+                serves &= ~gone
+            rows = np.flatnonzero(serves)
             if len(rows) == 0:
                 continue
             moved, step_var, step_score = _step(
-                xy[rows, r], pair_flow(r, t), pair_flow(t, r), size, config
+                xy[rows, r], pair_flow(r, t), pair_flow(t, r), size, config,
+                None if gray is None else (gray[r], gray[t]),
             )
             cand_var = variance[rows, r] + step_var
             cand_score = np.maximum(score[rows, r], step_score)
@@ -218,10 +270,15 @@ class MFTTracker(Tracker):
                 return supervision.flow(i, j).flow
             return query_store.read_direct(i, j).flow
 
-        return self.track_with_flows(queries, pair_flow, num_frames, (width, height))
+        return self.track_with_flows(queries, pair_flow, num_frames, (width, height), frames)
 
     def track_with_flows(
-        self, queries: Queries, pair_flow: PairFlow, num_frames: int, size: tuple[int, int]
+        self,
+        queries: Queries,
+        pair_flow: PairFlow,
+        num_frames: int,
+        size: tuple[int, int],
+        frames: np.ndarray | None = None,
     ) -> Tracks:
         """Track from a flow lookup.
 
@@ -231,6 +288,7 @@ class MFTTracker(Tracker):
                 :func:`needed_pairs`.
             num_frames: T.
             size: (width, height).
+            frames: uint8 [T, H, W, 3] RGB for the appearance check (None: no check).
 
         Returns:
             Tracks [N, T]; ``occlusion_score`` above 1 is occluded.
@@ -241,8 +299,12 @@ class MFTTracker(Tracker):
         variance = np.zeros((count, num_frames), np.float32)
         score = np.zeros((count, num_frames), np.float32)
         xy[np.arange(count), query_t] = queries.xy
+        gray = None
+        if frames is not None and self.config.appearance_threshold is not None:
+            gray = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames])
+            gray = gray.astype(np.float32) / 255.0
         for step in (1, -1):
-            sweep(query_t, xy, variance, score, pair_flow, size, self.config, step)
+            sweep(query_t, xy, variance, score, pair_flow, size, self.config, step, gray)
         threshold = self.config.uncertainty_threshold
         if threshold is not None:
             # An uncertain chain scores just above 1: occluded, but ranked below a failed check.
