@@ -109,7 +109,7 @@ def _check_method_chosen(argv: list[str]) -> None:
         return
     raise TapkitError(
         "no method chosen",
-        hint="add +method=<name>: flow_chain, omnimotion or surgmotion "
+        hint="add +method=<name>: flow_chain, mft, omnimotion or surgmotion "
         "(e.g. python -m tapkit +method=surgmotion)",
     )
 

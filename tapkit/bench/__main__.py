@@ -90,7 +90,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     parser.add_argument(
         "--methods",
         required=True,
-        help="comma-separated +method options, e.g. flow_chain,omnimotion,surgmotion",
+        help="comma-separated +method options, e.g. flow_chain,mft,omnimotion,surgmotion",
     )
     parser.add_argument(
         "--ablations",

@@ -144,6 +144,8 @@ class MFTConfig(ComponentConfig):
     appearance_patch: int = 7  # side of the square patches compared, px (odd)
     appearance_flat_std: float = 0.02  # patches with a grey std (in [0, 1]) under this carry no
     #   evidence: a step between two flat patches passes the appearance check
+    max_disagreement: float | None = 6.0  # px: while the step from the previous frame is not
+    #   occluded, drop far candidates landing further than this from it (null: pure MFT)
     uncertainty_threshold: float | None = None  # px: report a point occluded where the standard
     #   deviation of its chosen chain exceeds this (null: never)
     batch_pairs: int = 8  # ordered pairs per flow-supervisor call

@@ -18,6 +18,18 @@ both come from the flow itself, for any ``flow`` component:
 - its **uncertainty** is a variance in px^2: ``|f + b|^2 + step_variance`` per step, summed
   along the chain, as MFT sums its predicted variances.
 
+Three safeguards stand in for what the learned heads know and the cycle check cannot see,
+flows that are wrong alike in both directions (a tool sliding along its shaft, matched to where
+it was; a point that has left the view, matched to what is now there):
+
+- **appearance** (``appearance_threshold``): a step is occluded where the zero-mean normalised
+  cross-correlation of grey patches at its two ends is low (two flat patches pass: no evidence);
+- **agreement** (``max_disagreement``): while the step from the previous frame is not
+  occluded, a far candidate must land within this many px of it (an occluded step from the
+  previous frame, the case MFT is for, lifts the rule, so re-acquisition still works);
+- **out of view**: once the track has left the image, only the step from the previous frame
+  continues it (a flow cannot point outside the image, so a far one could only be wrong).
+
 The tracker sweeps forwards from each query's frame to the end, then backwards to the start,
 all queries at once. Flows come from the preprocessing cache: a ``window`` schedule with
 ``deltas`` as its intervals, no chaining (the 2 sum_d (T - d) pairs with d in ``deltas``, so
@@ -170,6 +182,8 @@ def sweep(
         if config.from_query:
             references += sorted(set(query_t[active].tolist()) - set(references))
         best_key = np.full(len(query_t), np.inf)
+        local_xy = np.zeros((len(query_t), 2), np.float32)
+        local_visible = np.zeros(len(query_t), bool)
         # A flow cannot point out of the image, so once the track has left the view a far
         # reference would bring it back at a wrong place in view: only the chain from the
         # previous frame may (the flow sampled at the border carries it back in).
@@ -192,6 +206,14 @@ def sweep(
             cand_var = variance[rows, r] + step_var
             cand_score = np.maximum(score[rows, r], step_score)
             key = cand_var + np.where(cand_score > 1.0, _OCCLUDED_PENALTY, 0.0)
+            if r == t - step:
+                local_xy[rows], local_visible[rows] = moved, cand_score <= 1.0
+            elif config.max_disagreement is not None:
+                # A far flow that is wrong alike both ways (a tool sliding along its shaft,
+                # matched to where it was) passes the cycle check; while the chain from the
+                # previous frame sees the point, a far candidate must land near it.
+                far = np.hypot(*(moved - local_xy[rows]).T) > config.max_disagreement
+                key = np.where(local_visible[rows] & far, np.inf, key)
             better = key < best_key[rows]
             chosen = rows[better]
             best_key[chosen] = key[better]
@@ -225,6 +247,19 @@ class MFTTracker(Tracker):
         for key in ("relative_threshold", "step_variance"):
             if getattr(config, key) < 0:
                 raise ConfigError(f"tracker.{key}={getattr(config, key)}: must be >= 0")
+        if config.max_disagreement is not None and config.max_disagreement < 0:
+            raise ConfigError(f"tracker.max_disagreement={config.max_disagreement}: must be >= 0",
+                              hint="or null to keep every far candidate (MFT as published)")
+        appearance = config.appearance_threshold
+        if appearance is not None and not -1.0 <= appearance < 1.0:
+            raise ConfigError(
+                f"tracker.appearance_threshold={appearance}: must be in [-1, 1)",
+                hint="a correlation threshold, e.g. 0.5, or null to switch the check off",
+            )
+        if config.appearance_patch < 1 or config.appearance_patch % 2 == 0:
+            raise ConfigError(
+                f"tracker.appearance_patch={config.appearance_patch}: must be a positive odd number"
+            )
         threshold = config.uncertainty_threshold
         if threshold is not None and not threshold > 0:
             raise ConfigError(
@@ -265,10 +300,13 @@ class MFTTracker(Tracker):
             written = direct_flows(frames, flow, extra, query_store, config, progress)
             log.info("mft: %d query-frame flow pairs (%d computed)", len(extra), written)
 
+        schedule_store = FlowCache(supervision.cache_dir, height, width)
+
         def pair_flow(i: int, j: int) -> np.ndarray:
-            if supervision.has_flow(i, j):
-                return supervision.flow(i, j).flow
-            return query_store.read_direct(i, j).flow
+            # Only the flow member of the pair file: its validity masks are not used here.
+            store = schedule_store if supervision.has_flow(i, j) else query_store
+            with np.load(store.direct_path(i, j)) as data:
+                return np.asarray(data["flow"])
 
         return self.track_with_flows(queries, pair_flow, num_frames, (width, height), frames)
 

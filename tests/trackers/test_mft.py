@@ -120,6 +120,19 @@ class TestKnownMotion:
         # The plain chain follows the bar once it is on it and never comes back.
         assert np.abs(chained.xy[0, 6:] - truth[6:]).max() > 10.0
 
+    def test_far_flows_wrong_alike_both_ways_are_dropped(self):
+        # Flows 8+ frames apart see no motion, in both directions: the cycle check passes them.
+        def make(i: int, j: int) -> np.ndarray:
+            step = 0.0 if abs(j - i) >= 8 else 2.0 * (j - i)
+            return np.broadcast_to(np.float32([step, 0.0]), (H, W, 2))
+
+        queries = Queries(t=[0], xy=[[10.0, 20.0]])
+        truth = 10.0 + 2.0 * np.arange(12)
+        pure = mft(max_disagreement=None).track_with_flows(queries, FlowTable(make), 12, (W, H))
+        assert abs(pure.xy[0, 8, 0] - truth[8]) > 10.0  # MFT alone takes the wrong far flow
+        guarded = mft().track_with_flows(queries, FlowTable(make), 12, (W, H))
+        np.testing.assert_allclose(guarded.xy[0, :, 0], truth, atol=1e-4)
+
     def test_a_clip_shorter_than_the_largest_delta(self):
         num_frames = 5
         flows = translation(1.5, -0.5)
@@ -183,6 +196,9 @@ class TestConfig:
             ({"occlusion_threshold": 0.0}, "occlusion_threshold"),
             ({"step_variance": -1.0}, "step_variance"),
             ({"uncertainty_threshold": 0.0}, "uncertainty_threshold"),
+            ({"max_disagreement": -1.0}, "max_disagreement"),
+            ({"appearance_threshold": 1.0}, "appearance_threshold"),
+            ({"appearance_patch": 4}, "appearance_patch"),
         ],
     )
     def test_bad_values_name_the_key(self, overrides, key):
