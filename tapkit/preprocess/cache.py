@@ -6,6 +6,7 @@ Layout under ``cache_root``::
         masks-<mask key>.npz                     tool masks, packed bits
         flow-<flow key>/                         Supervision.cache_dir
             manifest.json                        inputs, schedule, status
+            query/direct/00003_00017.npz         pairs outside the schedule (mft: query frame to t)
             direct/00003_00005.npz               flow float32 [H,W,2], cycle + occluded bits
             chain/00003_00009.npz                chain validity bits, replaced bits, values
             counts.npz, count_maps.npy           pair stats int64 [T,T], count maps uint16
