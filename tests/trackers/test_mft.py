@@ -235,3 +235,35 @@ def test_a_rerun_reuses_the_cached_flows(tmp_path, monkeypatch):
     second = mft().track(again, queries)
     np.testing.assert_array_equal(first.xy, second.xy)
     assert sorted(p.name for p in (tmp_path / "cache").rglob("*.npz")) == files
+
+
+def test_plus_method_mft_runs_and_records_itself(tmp_path):
+    """The CLI composes +method=mft with a bad-value check and records the tracker."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, TAPKIT_DISABLE_PLUGIN_AUTOLOAD="1")
+    small = ["data.num_frames=8", "data.width=96", "data.height=80", "output.overlay=false",
+             f"cache_dir={tmp_path / 'cache'}", "progress=false"]
+    run_dir = tmp_path / "run"
+    result = subprocess.run(
+        [sys.executable, "-m", "tapkit", "+method=mft", *small, f"hydra.run.dir={run_dir}"],
+        capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["components"]["tracker"]["name"] == "mft"
+    assert metrics["components"]["tracker"]["deltas"] == [1, 2, 4, 8, 16, 32]
+    assert metrics["components"]["flow"]["name"] == "dis"
+    assert "preprocess" in metrics["timing"]
+
+    bad = subprocess.run(
+        [sys.executable, "-m", "tapkit", "+method=mft", "tracker.deltas=[2,4]", *small,
+         f"hydra.run.dir={tmp_path / 'bad'}"],
+        capture_output=True, text=True, env=env, timeout=300,
+    )
+    assert bad.returncode != 0
+    assert "tracker.deltas" in bad.stdout + bad.stderr
+    assert "Traceback" not in bad.stdout + bad.stderr
