@@ -6,7 +6,7 @@ component classes live in their own modules and are imported when a run builds t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from tapkit.components.base import ComponentConfig
 
@@ -122,6 +122,33 @@ class FlowChainConfig(ComponentConfig):
     reacquire: bool = True  # keep chaining through short occlusions at the predicted position
     batch_pairs: int = 8  # frame pairs per flow-supervisor call
     backward: bool = True  # also track to frames before the query frame
+
+
+@dataclass
+class MFTConfig(ComponentConfig):
+    """MFT (Neoral et al., WACV 2024) over any flow component, with weight-free uncertainty and
+    occlusion from the forward-backward check (tapkit.trackers.mft)."""
+
+    name: str = "mft"
+    deltas: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32])  # frame gaps of the
+    #   reference frames t - delta each frame's candidates start from; must include 1
+    from_query: bool = True  # also a candidate by direct flow from the query frame (MFT's
+    #   "delta = infinity"): costs 2 (T - 1) flows per distinct query frame
+    occlusion_threshold: float = 3.0  # px: a step whose forward-backward error is above this
+    relative_threshold: float = 0.05  # ... plus this fraction of |f| + |b| is occluded
+    step_variance: float = 1.0  # px^2: variance every flow step adds besides the squared
+    #   forward-backward error, so that of equally consistent chains the shortest wins
+    appearance_threshold: float | None = 0.5  # a step is also occluded where the zero-mean
+    #   normalised cross-correlation of grey patches at both ends is below this (null: off);
+    #   it catches flows that are wrong in both directions alike, which the cycle check passes
+    appearance_patch: int = 7  # side of the square patches compared, px (odd)
+    appearance_flat_std: float = 0.02  # patches with a grey std (in [0, 1]) under this carry no
+    #   evidence: a step between two flat patches passes the appearance check
+    max_disagreement: float | None = 6.0  # px: while the step from the previous frame is not
+    #   occluded, drop far candidates landing further than this from it (null: pure MFT)
+    uncertainty_threshold: float | None = None  # px: report a point occluded where the standard
+    #   deviation of its chosen chain exceeds this (null: never)
+    batch_pairs: int = 8  # ordered pairs per flow-supervisor call
 
 
 @dataclass
