@@ -6,6 +6,7 @@ Usage::
     python -m tapkit +method=flow_chain data=video data.path=clip.mp4
     python -m tapkit -m +method=surgmotion loss.mask.value=0,1     # a multirun
     python -m tapkit plugins                              # plugins, components, failures
+    python -m tapkit export RUN_DIR --format csv|json|npz # convert a run's tracks.npz
 
 Errors in the user's input, configuration or environment (a :class:`~tapkit.errors.TapkitError`,
 a Hydra config error such as an unknown option, a full disk anywhere in the run) print one
@@ -121,6 +122,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         if argv[:1] == ["plugins"]:
             return list_plugins()
+        if argv[:1] == ["export"]:
+            from tapkit.data.export import export_main
+
+            return export_main(argv[1:])
         if argv[:1] in (["--version"], ["version"]):
             import tapkit
 

@@ -3,7 +3,7 @@
 1. read the clip (``data``) and choose the queries (a file, the annotation, or a grid);
 2. resize to the working resolution if one is set;
 3. track with the method's tracker (:mod:`tapkit.run`);
-4. map the tracks back to input-frame pixels and write ``tracks.npz``;
+4. map the tracks back to input-frame pixels and write ``tracks.npz`` and ``tracks.csv``;
 5. score against the ground truth, if any, into ``metrics.json`` (per group, the protocol,
    the components that actually ran, wall time per stage) and print a short table;
 6. draw ``overlay.mp4``.
@@ -63,11 +63,17 @@ def choose_queries(clip: Clip, data_cfg: DictConfig) -> Queries:
     return grid_queries(clip, step=step)
 
 
-def run_pipeline(cfg: DictConfig, host: PluginHost, run_dir: Path | None = None) -> float | None:
+def run_pipeline(
+    cfg: DictConfig, host: PluginHost, run_dir: Path | None = None, clip: Clip | None = None
+) -> float | None:
     """Run one job. Returns the tools AJ (or all-points AJ) when ground truth exists, so
-    Hydra sweepers can optimise it; else None."""
+    Hydra sweepers can optimise it; else None.
+
+    ``clip``: a clip already in memory (the Python API's arrays), used instead of reading
+    ``cfg.data``; its ``queries`` win over a grid as they do for a query file."""
     from tapkit.data import WorkingResolution, load_clip, write_json, write_tracks
     from tapkit.data.atomic import atomic_write_text
+    from tapkit.data.export import write_tracks_csv
 
     started = time.perf_counter()
     run_dir = Path(run_dir) if run_dir is not None else run_dir_of(cfg)
@@ -78,7 +84,7 @@ def run_pipeline(cfg: DictConfig, host: PluginHost, run_dir: Path | None = None)
 
     timer_stages: dict[str, float] = {}
     t0 = time.perf_counter()
-    clip = load_clip(cfg.data, cache_dir)
+    clip = load_clip(cfg.data, cache_dir) if clip is None else clip
     queries = choose_queries(clip, cfg.data)
     timer_stages["load"] = time.perf_counter() - t0
     log.info(
@@ -107,7 +113,8 @@ def run_pipeline(cfg: DictConfig, host: PluginHost, run_dir: Path | None = None)
     tracks = resolution.tracks_to_input(work_tracks)
 
     write_tracks(run_dir / "tracks.npz", tracks, queries)
-    outputs: dict[str, Any] = {"tracks": "tracks.npz"}
+    write_tracks_csv(run_dir / "tracks.csv", tracks, queries)
+    outputs: dict[str, Any] = {"tracks": "tracks.npz", "tracks_csv": "tracks.csv"}
     if dense_queries is not None:
         write_tracks(run_dir / "dense_tracks.npz", resolution.tracks_to_input(dense_tracks),
                      resolution.queries_to_input(dense_queries))
