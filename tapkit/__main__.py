@@ -5,6 +5,7 @@ Usage::
     python -m tapkit +method=surgmotion                   # the embedded demo
     python -m tapkit +method=flow_chain data=video data.path=clip.mp4
     python -m tapkit -m +method=surgmotion loss.mask.value=0,1     # a multirun
+    python -m tapkit -m +method=flow_chain data=surgicalmotion data.root=DIR data.sequence=all
     python -m tapkit plugins                              # plugins, components, failures
     python -m tapkit export RUN_DIR --format csv|json|npz # convert a run's tracks.npz
 
@@ -152,7 +153,9 @@ def _run_hydra(argv: list[str]) -> int:
 
     from tapkit.config import conf_dir, register_configs
     from tapkit.plugins import get_host
+    from tapkit.sweep import expand_all
 
+    argv = expand_all(argv)  # data.sequence=all -> every sequence of the dataset, as a sweep
     host = get_host()  # logs each plugin that fails to load (once)
     register_configs(host)
     paths = host.searchpaths()
