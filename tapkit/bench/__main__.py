@@ -7,6 +7,7 @@ Usage::
     python -m tapkit.bench --methods flow_chain,surgmotion --suite surgicalmotion --root DATA \\
         --out bench/sm --launcher submitit_slurm hydra.launcher.partition=gpu trainer=gpu
     python -m tapkit.bench --methods flow_chain --suite tapvid --path tapvid_davis.pkl --out bench/davis
+    python -m tapkit.bench collect multirun/2026-01-01_12-00-00 --out tables/   # any sweep dir
     python -m tapkit.bench --methods flow_chain,omnimotion,surgmotion --ablations --suite synthetic \
         --seeds 0 --difficulties medium --out bench/all flow=dis matcher=sift mask=files
 
@@ -439,6 +440,15 @@ def _write_plan(
 
 def main(argv: Sequence[str] | None = None) -> int:
     """The command line; returns the exit status (2 for errors in the user's input)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["collect"]:  # one table over finished runs (tapkit.bench.collect_cli)
+        from tapkit.bench.collect_cli import collect_main
+
+        try:
+            return collect_main(argv[1:])
+        except TapkitError as error:
+            print(f"tapkit.bench: error: {error}", file=sys.stderr)
+            return 2
     args = parse_args(argv)
     if not logging.getLogger().handlers:
         logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
