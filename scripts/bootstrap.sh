@@ -32,11 +32,13 @@ if ! .venv/bin/python -c "import torch" >/dev/null 2>&1; then
   fi
 fi
 
+# slurm (hydra-submitit-launcher, two small wheels) is installed so that CI runs the
+# submitit_local sweep test; ray is left out (~80 MB, and it pins cloudpickle<3).
 # torch 2.14.1 + torchvision 0.29.1 are the builds that work together (RAFT and SAM need
 # torchvision); on this project's machines pip takes both from the local disk.
 plugins=()
 for plugin in plugins/*/; do plugins+=(-e "$plugin"); done
 .venv/bin/python -m pip install --quiet --disable-pip-version-check \
-  "torch==2.14.1" "torchvision==0.29.1" -e ".[dev,joblib]" "${plugins[@]}"
+  "torch==2.14.1" "torchvision==0.29.1" -e ".[dev,joblib,slurm]" "${plugins[@]}"
 echo "$want" > "$stamp"
 echo "bootstrap: installed tapkit and plugins into .venv"

@@ -32,6 +32,8 @@ LAUNCHERS = {
     "joblib": ("joblib", "hydra-joblib-launcher"),
     "submitit_slurm": ("submitit_slurm", "hydra-submitit-launcher"),
     "submitit_local": ("submitit_local", "hydra-submitit-launcher"),
+    "slurm_gpu": ("slurm_gpu", "hydra-submitit-launcher"),  # conf/hydra/launcher/slurm_gpu.yaml
+    "ray": ("ray", "hydra-ray-launcher"),
 }
 _PLAIN_VALUE = re.compile(r"^[A-Za-z0-9_./+-]+$")
 
