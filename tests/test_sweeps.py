@@ -116,7 +116,7 @@ def test_a_two_job_sweep_with_submitit_local(tmp_path, dataset):
                     reason="hydra-ray-launcher is not installed (pip install tapkit[ray])")
 def test_a_two_job_sweep_with_ray_on_this_machine(tmp_path, dataset):
     _sweep_then_collect(tmp_path, dataset, ["hydra/launcher=ray",
-                                            "hydra.launcher.ray.init.num_cpus=2"])
+                                            "++hydra.launcher.ray.init.num_cpus=2"])
 
 
 @pytest.mark.skipif(not _has("hydra_plugins.hydra_submitit_launcher"),
