@@ -16,11 +16,12 @@ TAP-Vid's ``(t, y, x)`` (internally :class:`~tapkit.types.Queries` hold ``(t, xy
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import datetime
 import logging
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -252,6 +253,26 @@ def _in_memory_clip(cfg: Any, video: Any, queries: Any, masks: Any, cache_dir: P
     return dataclasses.replace(clip, queries=chosen)
 
 
+@contextlib.contextmanager
+def _progress_lines_shown() -> Iterator[None]:
+    """Show tapkit's INFO lines (stages, progress with ETA) on stderr during the call when
+    nothing is configured to show them (a notebook); a configured logging is left alone."""
+    logger = logging.getLogger("tapkit")
+    if logger.handlers or logging.getLogger().handlers:
+        yield
+        return
+    handler = logging.StreamHandler()
+    handler.setFormatter(logging.Formatter("[%(asctime)s] %(message)s", "%H:%M:%S"))
+    saved_level = logger.level
+    logger.addHandler(handler)
+    logger.setLevel(logging.INFO)
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.setLevel(saved_level)
+
+
 def _default_run_dir(method: str | None) -> Path:
     stamp = datetime.datetime.now().strftime("%Y-%m-%d_%H-%M-%S-%f")
     return Path("outputs") / (method or "run") / "api" / stamp
@@ -259,7 +280,8 @@ def _default_run_dir(method: str | None) -> Path:
 
 def track(video: Any = None, queries: Any = None, method: str | None = "surgmotion",
           overrides: Sequence[str] = (), masks: Any = None,
-          run_dir: str | os.PathLike | None = None, progress: bool = True) -> Result:
+          run_dir: str | os.PathLike | None = None,
+          progress: bool | Callable[[str, int, int, float | None], None] = True) -> Result:
     """Track points through a video, as ``python -m tapkit +method=<method> ...`` does.
 
     Args:
@@ -273,7 +295,10 @@ def track(video: Any = None, queries: Any = None, method: str | None = "surgmoti
         overrides: Hydra overrides, as on the command line (``["preset=test", "flow=dis"]``).
         masks: tool masks, bool ``[T, H, W]`` or a folder of mask PNGs; None: none.
         run_dir: where the run writes its files; None: ``outputs/<method>/api/<time>``.
-        progress: progress lines with ETA for preprocessing, training and inference.
+        progress: True: progress with an ETA for preprocessing (pairs), training (steps) and
+            inference (points): a bar on a terminal, else log lines (shown here when logging
+            is not configured); False: none; a callable: ``progress(stage, done, total,
+            eta_seconds)`` for every update instead (``eta_seconds`` None while unknown).
 
     Returns:
         The :class:`Result` (read back from the run dir, so it is what the files hold).
@@ -289,12 +314,14 @@ def track(video: Any = None, queries: Any = None, method: str | None = "surgmoti
     from tapkit.components.device import check_devices
     from tapkit.pipeline import run_pipeline
     from tapkit.plugins import get_host
+    from tapkit.progress import listening
 
     host = get_host()
     argv = [*_video_overrides(video, queries, masks)]
     if isinstance(queries, int | float) and not isinstance(queries, bool) and video is not None:
         argv.append(f"data.grid_step={queries}")
-    argv += [str(o) for o in overrides] + [f"progress={str(bool(progress)).lower()}"]
+    shown = progress is True
+    argv += [str(o) for o in overrides] + [f"progress={str(shown).lower()}"]
     cfg = compose_config(method, argv, host)
     run_dir = Path(run_dir) if run_dir is not None else _default_run_dir(method)
     run_dir = run_dir.expanduser().resolve()
@@ -304,10 +331,15 @@ def track(video: Any = None, queries: Any = None, method: str | None = "surgmoti
         cfg.hydra.runtime.output_dir = str(run_dir)
     hydra_config = HydraConfig.instance()
     saved = hydra_config.cfg
+    stack = contextlib.ExitStack()
     hydra_config.set_config(cfg)
     with read_write(cfg), open_dict(cfg):
         del cfg["hydra"]
+    listener = progress if callable(progress) else None
     try:
+        stack.enter_context(listening(listener))
+        if shown:
+            stack.enter_context(_progress_lines_shown())
         check_devices(cfg)
         cache_dir = Path(str(cfg.cache_dir)).expanduser()
         clip = _in_memory_clip(cfg, video, queries, masks, cache_dir)
@@ -320,6 +352,7 @@ def track(video: Any = None, queries: Any = None, method: str | None = "surgmoti
             raise
         raise user from error
     finally:
+        stack.close()
         hydra_config.cfg = saved
     return load(run_dir)
 

@@ -143,9 +143,19 @@ def test_load_a_missing_run_dir(tmp_path):
 
 @pytest.mark.slow
 def test_surgmotion_on_the_demo_with_the_test_preset(tmp_path):
+    seen: dict[str, list[tuple[int, int, float | None]]] = {}
+
+    def progress(stage, done, total, eta):
+        seen.setdefault(stage, []).append((done, total, eta))
+
     result = tapkit.track(method="surgmotion",
                           overrides=[*FAST, "flow=dis", "matcher=sift", "mask=files"],
-                          run_dir=tmp_path / "run", progress=False)
+                          run_dir=tmp_path / "run", progress=progress)
+    # Every long stage reports, up to its total: preprocessing pairs, steps, query points.
+    assert {"flow", "train", "track"} <= set(seen)
+    assert seen["train"][-1][:2] == (20, 20)  # preset=test: 20 steps
+    assert seen["track"][-1][:2] == (len(result.tracks),) * 2
+    assert any(eta is not None for _, _, eta in seen["train"])
     assert result.components["tracker"]["name"] == "tto"
     assert result.info["method"] == "surgmotion"
     assert np.isfinite(result.tracks).all()

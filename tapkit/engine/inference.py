@@ -74,6 +74,7 @@ def track_points(
     samples_per_chunk: int = 1 << 17,
     query_layer: torch.Tensor | None = None,
     layer_split: float | None = None,
+    progress: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """Track query points through every frame.
 
@@ -103,6 +104,7 @@ def track_points(
             of it: tissue under an instrument is left to the masks
             (``tracker.mask_occlusion``), tool behind tool to the depth order.
         layer_split: the depth between the layers (needed with ``query_layer``).
+        progress: report the query chunks done, with an ETA (:class:`tapkit.progress.Progress`).
 
     Returns:
         xy float32 [N, T, 2] (the query frame maps exactly to the query itself), and
@@ -126,6 +128,9 @@ def track_points(
         if query_layer.shape[0] != n_total:
             raise ValueError(f"query_layer has {query_layer.shape[0]} entries for {n_total} queries")
 
+    from tapkit.progress import Progress
+
+    bar = Progress(n_total, "track", "point", progress)
     for start in range(0, n_total, batch_size):
         xy_q = query_xy[start : start + batch_size]
         t_q = query_t[start : start + batch_size]
@@ -178,7 +183,9 @@ def track_points(
 
             xy_out[start : start + n, j0 : j0 + f] = xy_j.transpose(0, 1)
             score_out[start : start + n, j0 : j0 + f] = score.transpose(0, 1)
+        bar.update(n)
 
+    bar.close()
     # The query frame: the bijection's round trip is exact only to ~1e-6; state it exactly.
     rows = torch.arange(n_total, device=device)
     inside = query_t < num_frames

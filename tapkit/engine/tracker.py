@@ -264,7 +264,8 @@ class TTOTracker(Tracker):
         model = module.model.to(context.device).eval()
         with context.timer.stage("inference"), torch.no_grad():
             xy, score = self._infer(model, queries, supervision, render, context.device,
-                                    self._query_layers(queries, supervision, loss, render))
+                                    self._query_layers(queries, supervision, loss, render),
+                                    progress=bool(context.cfg.get("progress", True)))
         occluded = score > self.config.occlusion_threshold
         occluded |= self._mask_occlusion(xy, queries, supervision)
         return Tracks(xy=xy, occluded=occluded, occlusion_score=score)
@@ -308,7 +309,7 @@ class TTOTracker(Tracker):
         return np.where(on_tool, 1, -1).astype(np.int64), float(split)
 
     def _infer(self, model, queries: Queries, supervision, render: RenderConfig, device: str,
-               layers: tuple[np.ndarray, float] | None = None):
+               layers: tuple[np.ndarray, float] | None = None, progress: bool = False):
         import torch
 
         from tapkit.engine.inference import track_points
@@ -325,6 +326,7 @@ class TTOTracker(Tracker):
             batch_size=int(self.config.query_batch),
             query_layer=None if layers is None else torch.as_tensor(layers[0], device=device),
             layer_split=None if layers is None else layers[1],
+            progress=progress,
         )
         return xy.cpu().numpy(), score.cpu().numpy()
 
@@ -336,6 +338,7 @@ class TTOTracker(Tracker):
 
         from tapkit.engine.data import PairDataModule
         from tapkit.engine.module import TTOModule
+        from tapkit.engine.progress import TrainProgress
         from tapkit.engine.sampling import PairSampler
 
         options = trainer_options(context.cfg, context.device, train)
@@ -369,10 +372,11 @@ class TTOTracker(Tracker):
             max_steps=int(train.steps),
             max_epochs=-1,
             logger=self._loggers(run_dir),
-            callbacks=[self._checkpointing(run_dir, train), *self.callbacks],
+            callbacks=[self._checkpointing(run_dir, train), *self.callbacks,
+                       TrainProgress(bool(context.cfg.get("progress", True)))],
             plugins=[atomic_checkpoint_io()],
             log_every_n_steps=max(1, int(train.log_every)),
-            enable_progress_bar=bool(context.cfg.get("progress", True)),
+            enable_progress_bar=False,  # TrainProgress: Lightning's bar has no total (no ETA)
             enable_model_summary=False,
             num_sanity_val_steps=0,
             limit_val_batches=0,

@@ -89,8 +89,14 @@ class _Progress:
         self.next_done = initial + self.step
 
     def update(self, count: int) -> None:
+        from tapkit.progress import notify
+
         self.bar.update(count)
         self.done += count
+        elapsed = _clock() - self.started
+        rate = (self.done - self.initial) / elapsed if elapsed > 0 else 0.0
+        # The Python API's progress callback (tapkit.progress.listening), terminal or not.
+        notify(self.desc, self.done, self.total, (self.total - self.done) / rate if rate else None)
         if not self.logging:
             return
         now = _clock()
