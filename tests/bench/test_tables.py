@@ -306,7 +306,7 @@ class TestMultirunCommand:
         assert slurm[-2:] == ["hydra/launcher=submitit_slurm", "hydra.launcher.partition=gpu"]
         assert not any("n_jobs" in a for a in slurm)
         with pytest.raises(ConfigError, match="launcher"):
-            multirun_command(block, "/o", LaunchOptions(launcher="ray"))
+            multirun_command(block, "/o", LaunchOptions(launcher="dask"))  # ray is known now
 
     def test_values_that_need_quotes_are_quoted(self):
         assert quote_value("seq_01") == "seq_01"
