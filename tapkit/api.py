@@ -142,9 +142,12 @@ def compose_config(method: str | None = "surgmotion", overrides: Sequence[str] =
     paths = host.searchpaths()
     if paths:
         argv.append(f"hydra.searchpath=[{','.join(paths)}]")
-    if GlobalHydra.instance().is_initialized():
-        # Called from inside a Hydra app (or a notebook that initialised Hydra): compose
-        # needs its own initialisation; the caller's is restored by Hydra's context manager.
+    from hydra.initialize import get_gh_backup, restore_gh_from_backup
+
+    # Called from inside a Hydra app (or a notebook that initialised Hydra), compose needs its
+    # own initialisation: the caller's is put back afterwards.
+    outer = get_gh_backup() if GlobalHydra.instance().is_initialized() else None
+    if outer is not None:
         GlobalHydra.instance().clear()
     try:
         with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
@@ -155,6 +158,9 @@ def compose_config(method: str | None = "surgmotion", overrides: Sequence[str] =
             raise
         raise ConfigError(message, hint="check the overrides; python -m tapkit plugins lists "
                           "every component option") from error
+    finally:
+        if outer is not None:
+            restore_gh_from_backup(outer)
 
 
 def _video_overrides(video: Any, queries: Any, masks: Any) -> list[str]:

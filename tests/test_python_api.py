@@ -58,7 +58,9 @@ def test_track_the_demo_matches_its_run_dir_and_scores(tmp_path):
     # evaluate() reproduces the run's own scores from the same ground truth ...
     from tapkit.data import load_clip
 
-    cfg = tapkit.api.compose_config("flow_chain", FAST)
+    from tapkit.api import compose_config
+
+    cfg = compose_config("flow_chain", FAST)
     clip = load_clip(cfg.data, tmp_path / "cache")
     scores = tapkit.evaluate(again, clip)
     assert scores["all"]["average_jaccard"] == pytest.approx(result.metrics["all"]
@@ -160,3 +162,15 @@ def test_surgmotion_on_the_demo_with_the_test_preset(tmp_path):
     assert result.info["method"] == "surgmotion"
     assert np.isfinite(result.tracks).all()
     assert 0.0 <= result.metrics["tools"]["average_jaccard"] <= 1.0
+
+
+def test_composing_inside_an_initialised_hydra_keeps_the_callers(tmp_path):
+    from hydra import compose, initialize_config_dir
+
+    from tapkit.api import compose_config
+
+    (tmp_path / "mine").mkdir()
+    (tmp_path / "mine" / "app.yaml").write_text("x: 1\n")
+    with initialize_config_dir(config_dir=str(tmp_path / "mine"), version_base="1.3"):
+        assert compose_config("flow_chain", ["preset=test"]).tracker.name == "flow_chain"
+        assert compose("app").x == 1  # the caller's Hydra is back
