@@ -56,9 +56,8 @@ def test_track_the_demo_matches_its_run_dir_and_scores(tmp_path):
     again = tapkit.load(tmp_path / "run")
     np.testing.assert_array_equal(again.query_points, result.query_points)
     # evaluate() reproduces the run's own scores from the same ground truth ...
-    from tapkit.data import load_clip
-
     from tapkit.api import compose_config
+    from tapkit.data import load_clip
 
     cfg = compose_config("flow_chain", FAST)
     clip = load_clip(cfg.data, tmp_path / "cache")
