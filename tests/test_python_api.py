@@ -128,6 +128,7 @@ def test_a_frame_folder_path(tmp_path):
          DataError, "t=9"),
         (dict(overrides=["flow=nope"]), ConfigError, "flow/nope"),
         (dict(method="nope"), ConfigError, "method/nope"),
+        (dict(masks="masks/"), ConfigError, "not a path"),
     ],
 )
 def test_bad_input_raises_the_clis_errors(tmp_path, kwargs, error, fragment):
