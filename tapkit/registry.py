@@ -16,6 +16,7 @@ from typing import Any
 from omegaconf import DictConfig, OmegaConf
 
 from tapkit.errors import ConfigError
+from tapkit.validate import validate_object
 
 #: The component kinds, with what each one does.
 KINDS: dict[str, str] = {
@@ -157,9 +158,15 @@ class Registry:
             )
         try:
             merged = OmegaConf.merge(OmegaConf.structured(spec.config), node)
-            return OmegaConf.to_object(merged)
+            config = OmegaConf.to_object(merged)
         except Exception as exc:  # omegaconf's validation errors
-            raise ConfigError(f"bad value in the {kind}={spec.name} config: {exc}") from None
+            message = str(getattr(exc, "msg", exc)).splitlines()[0]
+            raise ConfigError(f"bad value in the {kind}={spec.name} config: {message}",
+                              hint=f"its options are: {', '.join(sorted(fields))}") from None
+        # The same checks for every component, a plugin's included: its rules and its
+        # dataclass's validate() (tapkit.validate).
+        validate_object(config, kind)
+        return config
 
     def build(self, kind: str, node: Any, **kwargs: Any) -> Any:
         """Instantiate the component a config node names; ``None`` for a ``none`` option.
