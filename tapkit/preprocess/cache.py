@@ -31,9 +31,9 @@ checkpoint file it names (:func:`checkpoint_fingerprint`), so that a new file at
 Splitting the key this way means changing the matcher or the masks never recomputes flows,
 the expensive part. Each pair is one file, written to a temporary name in the same folder and
 renamed with ``os.replace`` (atomic on POSIX), so an interrupted run leaves only whole files, and
-a rerun skips every pair whose file exists. Files are not fsync'ed (thousands of small files):
-the cache survives a killed or interrupted process, not a power cut in mid-write; delete the
-flow folder if that happened.
+a rerun skips every pair whose file exists and is whole. Files are not fsync'ed (thousands of
+small files): after a power cut in mid-write a damaged file is found, deleted with a warning and
+computed again (:mod:`tapkit.preprocess.integrity`).
 """
 
 from __future__ import annotations
@@ -55,6 +55,7 @@ import numpy as np
 
 from tapkit.preprocess.chain import ChainedFlow, DirectFlow
 from tapkit.preprocess.config import MATCH_FIELDS, NON_KEY_FIELDS, PreprocessConfig
+from tapkit.preprocess.integrity import reading
 from tapkit.types import Matches
 
 log = logging.getLogger(__name__)
@@ -312,7 +313,8 @@ class FlowCache:
 
     def read_direct(self, i: int, j: int, flow: bool = True) -> DirectFlow:
         """The stored direct flow; ``flow=False`` reads only the masks (flow is then None)."""
-        with np.load(self.direct_path(i, j)) as data:
+        path = self.direct_path(i, j)
+        with reading(path), np.load(path) as data:
             return DirectFlow(
                 flow=np.asarray(data["flow"]) if flow else None,  # type: ignore[arg-type]
                 cycle_valid=unpack(data["cycle_valid"], self.shape),
@@ -335,7 +337,8 @@ class FlowCache:
         )
 
     def read_chain(self, i: int, j: int, values: bool = True) -> ChainedFlow:
-        with np.load(self.chain_path(i, j)) as data:
+        path = self.chain_path(i, j)
+        with reading(path), np.load(path) as data:
             return ChainedFlow(
                 valid=unpack(data["valid"], self.shape),
                 replaced=unpack(data["replaced"], self.shape),
@@ -367,7 +370,7 @@ def write_matches(path: Path, matches: Matches, flow_consistent: np.ndarray) -> 
 
 
 def read_matches(path: Path) -> tuple[Matches, np.ndarray]:
-    with np.load(path) as data:
+    with reading(path), np.load(path) as data:
         return (
             Matches(data["xy_i"], data["xy_j"], data["score"]),
             np.asarray(data["flow_consistent"], bool),

@@ -36,6 +36,7 @@ from tapkit.preprocess.chain import DirectFlow, chain_sweep
 from tapkit.preprocess.config import PreprocessConfig
 from tapkit.preprocess.counts import PairCounts
 from tapkit.preprocess.cycle import cycle_check
+from tapkit.preprocess.integrity import reading, usable
 from tapkit.preprocess.matches import flow_consistent, match_schedule
 from tapkit.preprocess.pairs import FlowSchedule, flow_schedule
 from tapkit.preprocess.supervision import Supervision
@@ -272,8 +273,8 @@ def _masks_stage(
         return None
     document = c.mask_key_document(provider, c.array_hash(clip.masks))
     path = clip_dir / f"masks-{c.key_of(document)}.npz"
-    if path.is_file() and c.readable(path):
-        with np.load(path) as data:
+    if usable(path):
+        with reading(path), np.load(path) as data:
             return c.unpack(data["masks"], shape)
     started = time.perf_counter()
     tool = np.asarray(provider(clip))
@@ -366,8 +367,9 @@ def _flow_to_numpy(out: Any, count: int, size: tuple[int, int]) -> np.ndarray:
 
 
 def _done(path: Path) -> bool:
-    # Files are written atomically (temp + rename), so an existing file is a complete one.
-    return path.is_file() and path.stat().st_size > 0
+    # Files are written atomically (temp + rename), so an existing file is a complete one,
+    # unless a power cut or a bad copy damaged it: then it is deleted and computed again.
+    return usable(path)
 
 
 class _DirectReader:
@@ -434,7 +436,7 @@ def _chain_stage(
 
 
 def _counts_stage(schedule: FlowSchedule, store: c.FlowCache, config: PreprocessConfig) -> None:
-    if store.counts_path.is_file() and store.count_maps_path.is_file():
+    if usable(store.count_maps_path) and usable(store.counts_path):
         return
     height, width = store.shape
     counts = PairCounts(schedule.num_frames, height, width)

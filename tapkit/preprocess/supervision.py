@@ -20,6 +20,7 @@ import numpy as np
 
 from tapkit.errors import TapkitError
 from tapkit.preprocess.cache import FlowCache, load_json, pair_name, read_matches
+from tapkit.preprocess.integrity import reading
 from tapkit.types import Matches
 
 Pair = tuple[int, int]
@@ -169,7 +170,8 @@ class Supervision:
     def pair_stats(self) -> np.ndarray:
         """int64 [T, T]: valid pixels of each ordered pair (0 on the diagonal and without flow)."""
         if self._pair_stats is None:
-            with np.load(self._cache.counts_path) as data:
+            path = self._cache.counts_path
+            with reading(path), np.load(path) as data:
                 self._pair_stats = np.asarray(data["pair_stats"], np.int64)
         return self._pair_stats.copy()
 
@@ -177,7 +179,9 @@ class Supervision:
         """float32 [H, W]: for each pixel of frame i, the number of frames it has a valid
         correspondence in."""
         if self._count_maps is None:
-            self._count_maps = np.load(self._cache.count_maps_path, mmap_mode="r")
+            path = self._cache.count_maps_path
+            with reading(path):
+                self._count_maps = np.load(path, mmap_mode="r")
         return np.asarray(self._count_maps[int(i)], np.float32)
 
     # Matches ---------------------------------------------------------------------------------
