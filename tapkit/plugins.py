@@ -62,8 +62,26 @@ class PluginHost:
     failures: list[PluginFailure] = field(default_factory=list)
 
     def searchpaths(self) -> list[str]:
+        """Every plugin's extra Hydra config folders; a plugin whose hook fails is recorded in
+        :attr:`failures` and skipped (once: its hook is not called again)."""
         paths: list[str] = []
-        for result in self.manager.hook.tapkit_config_searchpath():
+        hook = self.manager.hook.tapkit_config_searchpath
+        for impl in reversed(hook.get_hookimpls()):  # pluggy's call order
+            name = self.manager.get_name(impl.plugin) or str(impl.plugin)
+            try:
+                result = impl.function()
+            except KeyboardInterrupt:
+                raise
+            except BaseException as exc:
+                log.warning("tapkit plugin %r failed to give its config search path: %s",
+                            name, exc)
+                self.failures.append(PluginFailure(name, name, "searchpath", _describe(exc)))
+                self.manager.unregister(impl.plugin)
+                self.plugins = [p for p in self.plugins if p.name != name]
+                for specs in self.registry._specs.values():  # its components go with it
+                    for key in [k for k, spec in specs.items() if spec.plugin == name]:
+                        del specs[key]
+                continue
             paths.extend(result or [])
         return paths
 
@@ -123,7 +141,10 @@ def create_host(
             if manager.is_registered(module):
                 continue
             manager.register(module, name=name)
-        except Exception as exc:  # a broken plugin must not break the others
+        except KeyboardInterrupt:
+            raise
+        except BaseException as exc:  # a broken plugin (even one calling sys.exit at import)
+            # must not break the others
             log.warning("tapkit plugin %r (%s) failed to load: %s", name, module_name, exc)
             host.failures.append(PluginFailure(name, module_name, source, _describe(exc)))
             continue
@@ -166,7 +187,9 @@ def _register_components(host: PluginHost, order: list[ModuleType]) -> None:
         snapshot = {k: dict(v) for k, v in host.registry._specs.items()}
         try:
             manager.subset_hook_caller(hook, remove_plugins=others)(registry=host.registry)
-        except Exception as exc:
+        except KeyboardInterrupt:
+            raise
+        except BaseException as exc:  # SystemExit included: isolate the plugin
             host.registry._specs = snapshot  # drop whatever it half-registered
             log.warning("tapkit plugin %r failed to register its components: %s", name, exc)
             host.failures.append(PluginFailure(name, module.__name__, "register", _describe(exc)))
