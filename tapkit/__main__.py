@@ -22,12 +22,25 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from tapkit.errors import DataError, TapkitError
+from tapkit.errors import ConfigError, DataError, TapkitError
 
 log = logging.getLogger("tapkit")
 
 #: Exit status for errors in the user's input, configuration or environment.
 EXIT_USER_ERROR = 2
+
+
+#: Exit statuses of a run stopped by SIGINT (Ctrl+C) and SIGTERM (128 + the signal number).
+EXIT_SIGINT, EXIT_SIGTERM = 130, 143
+
+
+class _Stopped(BaseException):
+    """Ends the command (a multirun's other jobs included) after an interrupted training run
+    was reported; carries the exit status."""
+
+    def __init__(self, status: int) -> None:
+        super().__init__(status)
+        self.status = status
 
 
 #: OSError numbers that mean "no room left" (ENOSPC, EDQUOT, EFBIG).
@@ -70,9 +83,28 @@ def _hydra_config_error(exc: BaseException) -> str | None:
     if not isinstance(exc, CompactHydraException):
         return None
     message = str(exc)
-    if isinstance(exc.__cause__, OmegaConfBaseException):
-        message += f"\n{exc.__cause__}"
+    cause = exc.__cause__
+    if isinstance(cause, OmegaConfBaseException):
+        message += f"\n{cause}"
+        valid = _valid_keys(cause)
+        if valid:
+            node = (getattr(cause, "full_key", "") or "").rpartition(".")[0] or "this node"
+            message += f"\nvalid keys of {node}: {', '.join(valid)}"
     return message
+
+
+def _valid_keys(error: BaseException) -> list[str]:
+    """The fields of the config dataclass an unknown-key error is about (empty if none)."""
+    import dataclasses
+
+    from omegaconf.errors import ConfigAttributeError, ConfigKeyError
+
+    if not isinstance(error, (ConfigAttributeError, ConfigKeyError)):
+        return []
+    kind = getattr(error, "object_type", None)
+    if not (isinstance(kind, type) and dataclasses.is_dataclass(kind)):
+        return []
+    return sorted(f.name for f in dataclasses.fields(kind))
 
 
 def list_plugins(stream=None) -> int:
@@ -128,6 +160,14 @@ def main(argv: list[str] | None = None) -> int:
             return 0
         _check_method_chosen(argv)
         return _run_hydra(argv)
+    except _Stopped as stopped:  # an interrupted training run, already reported
+        return stopped.status
+    except KeyboardInterrupt:  # Ctrl+C outside training (e.g. while preprocessing)
+        if debug:
+            raise
+        print("tapkit: interrupted; rerun the same command to resume (finished work is "
+              "cached)", file=sys.stderr)
+        return EXIT_SIGINT
     except Exception as error:
         # What Hydra raises before or around the job (a config error, a full disk while it
         # saves <run dir>/.hydra/) arrives here: _run_hydra makes Hydra re-raise.
@@ -154,17 +194,25 @@ def _run_hydra(argv: list[str]) -> int:
     if paths:
         argv.append(f"hydra.searchpath=[{','.join(paths)}]")
 
-    status = {"code": 0}
+    status: dict[str, Any] = {"code": 0, "started": False}
     debug = _debug_requested(argv)  # before HYDRA_FULL_ERROR is set below
 
     @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="config")
     def task(cfg: DictConfig) -> float | None:
         from tapkit.components.device import check_devices
+        from tapkit.engine.interrupt import TrainingInterrupted
         from tapkit.pipeline import run_pipeline
+        from tapkit.validate import validate_run
 
+        status["started"] = True
         try:
+            validate_run(cfg, host.registry)  # every setting, before anything is read
             check_devices(cfg)  # before the clip is read or preprocessed
             result = run_pipeline(cfg, host)
+        except TrainingInterrupted as stopped:
+            # Nothing was written as a result; the checkpoint is kept for the rerun.
+            log.error("%s", stopped.message)
+            raise _Stopped(stopped.exit_status) from None
         except Exception as error:
             user = user_error(error)
             if user is None or debug or cfg.get("debug", False):
@@ -186,6 +234,14 @@ def _run_hydra(argv: list[str]) -> int:
         hydra_utils._save_config = _save_config_atomically
     try:
         task()
+    except OSError as error:
+        if status.get("started") or user_error(error) is not None:
+            raise
+        # Hydra creates the run dir (and writes .hydra/ into it) before the job starts.
+        raise ConfigError(
+            f"cannot create the run dir {error.filename or ''}: {error.strerror or error}",
+            hint="choose another run dir (hydra.run.dir=...); a file may be in the way",
+        ) from None
     finally:
         sys.argv = saved_argv
         if saved_save_config is not None:

@@ -21,6 +21,7 @@ import numpy as np
 from omegaconf import DictConfig, OmegaConf
 
 from tapkit.components.device import resolve_device
+from tapkit.engine.finite import check_finite_tracks
 from tapkit.plugins import PluginHost
 from tapkit.run import RunContext, track
 from tapkit.types import Clip, Queries, Tracks
@@ -39,6 +40,26 @@ def run_dir_of(cfg: DictConfig) -> Path:
         return Path(HydraConfig.get().runtime.output_dir)
     except (ValueError, ImportError):
         return Path.cwd()
+
+
+def make_run_dir(run_dir: Path) -> None:
+    """Create the run dir, or say clearly why it cannot be (a file in the way, no permission).
+
+    Raises:
+        ConfigError: naming the dir and the reason.
+    """
+    from tapkit.errors import ConfigError
+
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as error:
+        raise ConfigError(
+            f"cannot create the run dir {run_dir}: {error.strerror or error}",
+            hint="choose another run dir (hydra.run.dir=...); a file may be in the way",
+        ) from None
+    if not run_dir.is_dir():
+        raise ConfigError(f"cannot create the run dir {run_dir}: a file is in the way",
+                          hint="choose another run dir (hydra.run.dir=...)")
 
 
 def seed_everything(seed: int) -> None:
@@ -68,10 +89,12 @@ def run_pipeline(cfg: DictConfig, host: PluginHost, run_dir: Path | None = None)
     Hydra sweepers can optimise it; else None."""
     from tapkit.data import WorkingResolution, load_clip, write_json, write_tracks
     from tapkit.data.atomic import atomic_write_text
+    from tapkit.validate import validate_run
 
     started = time.perf_counter()
+    validate_run(cfg, host.registry)  # every setting, before any data is read
     run_dir = Path(run_dir) if run_dir is not None else run_dir_of(cfg)
-    run_dir.mkdir(parents=True, exist_ok=True)
+    make_run_dir(run_dir)
     cache_dir = Path(str(cfg.cache_dir)).expanduser()
     seed_everything(int(cfg.seed))
     device = resolve_device(str(cfg.device))
@@ -104,6 +127,11 @@ def run_pipeline(cfg: DictConfig, host: PluginHost, run_dir: Path | None = None)
         work_tracks, dense_tracks = _split_tracks(both_tracks, len(work_queries))
     else:
         work_tracks = track(context, work_queries)
+    # Whatever the tracker, a non-finite position is never written as a result.
+    check_finite_tracks(work_tracks.xy, work_tracks.occlusion_score, tracker=_method_name(cfg))
+    if dense_queries is not None:
+        check_finite_tracks(dense_tracks.xy, dense_tracks.occlusion_score,
+                            tracker=_method_name(cfg))
     tracks = resolution.tracks_to_input(work_tracks)
 
     write_tracks(run_dir / "tracks.npz", tracks, queries)
@@ -219,8 +247,10 @@ def _score(clip: Clip, tracks: Tracks, cfg: DictConfig) -> dict[str, Any]:
 
     truth = clip.truth
     assert truth is not None
+    from tapkit.data.truth import scorable
+
     protocol = scoring_protocol(cfg)
-    labelled = truth.labelled
+    labelled = scorable(truth, clip.name)  # never a silent zero for inconsistent entries
     if protocol == "surgmotion_paper":
         # The paper's script drops ground truth written as (-1, -1) (out of view); readers
         # turn those into NaN positions, so drop the entries without a position here.

@@ -126,3 +126,26 @@ def check_array(
             hint="see docs/formats.md for the expected keys and shapes",
         )
     return array
+
+
+def scorable(truth: GroundTruth, source: str = "") -> np.ndarray:
+    """bool [N, T]: the labelled entries that can be scored.
+
+    An entry marked visible (``occluded=False``) whose position is NaN or infinite is
+    inconsistent: no protocol can score it (the TAP-Vid in-view test would silently read it as
+    hidden), so it is excluded, with a warning naming how many and which points. Hidden
+    entries without a position are normal and kept.
+    """
+    labelled = np.asarray(truth.labelled, bool)
+    finite = np.isfinite(np.asarray(truth.tracks.xy, np.float64)).all(axis=-1)
+    bad = labelled & ~np.asarray(truth.tracks.occluded, bool) & ~finite
+    if bad.any():
+        points = np.flatnonzero(bad.any(axis=1))
+        shown = ", ".join(str(p) for p in points[:10]) + (", ..." if len(points) > 10 else "")
+        logger.warning(
+            "%s: %d ground-truth entries of %d points (%s) are marked visible but have no "
+            "finite position; they are excluded from scoring (fix the annotation: mark them "
+            "occluded or give their position)",
+            source or "ground truth", int(bad.sum()), len(points), shown,
+        )
+    return labelled & ~bad

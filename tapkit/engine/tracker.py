@@ -36,6 +36,7 @@ from omegaconf import DictConfig, OmegaConf
 from tapkit.builtin.config import TTOConfig
 from tapkit.components.tracker import Tracker
 from tapkit.engine.config import LossConfig, RenderConfig, TrainConfig
+from tapkit.engine.finite import check_finite_tracks
 from tapkit.errors import ConfigError
 from tapkit.types import Queries, Tracks
 
@@ -253,6 +254,8 @@ class TTOTracker(Tracker):
         self.callbacks: list[Any] = []
         #: The trained module of the last :meth:`track` (for inspection and tests).
         self.module: Any = None
+        #: The optimisation steps the last :meth:`fit` ended at.
+        self.trained_steps = 0
 
     def track(self, context: RunContext, queries: Queries) -> Tracks:
         """Train on ``context.clip`` and track ``queries`` (working-resolution pixels)."""
@@ -265,6 +268,8 @@ class TTOTracker(Tracker):
         with context.timer.stage("inference"), torch.no_grad():
             xy, score = self._infer(model, queries, supervision, render, context.device,
                                     self._query_layers(queries, supervision, loss, render))
+        check_finite_tracks(xy, score, step=self.trained_steps, steps=int(train.steps),
+                            precision=str(train.precision))
         occluded = score > self.config.occlusion_threshold
         occluded |= self._mask_occlusion(xy, queries, supervision)
         return Tracks(xy=xy, occluded=occluded, occlusion_score=score)
@@ -335,6 +340,7 @@ class TTOTracker(Tracker):
         import torch
 
         from tapkit.engine.data import PairDataModule
+        from tapkit.engine.interrupt import InterruptGuard
         from tapkit.engine.module import TTOModule
         from tapkit.engine.sampling import PairSampler
 
@@ -364,12 +370,14 @@ class TTOTracker(Tracker):
             check_checkpoint(ckpt_path, stamp)
             log.info("resuming from %s", ckpt_path)
 
+        # SIGINT / SIGTERM: checkpoint, stop, and no tracks (tapkit.engine.interrupt).
+        guard = InterruptGuard(run_dir / "checkpoints" / "last.ckpt")
         trainer = L.Trainer(
             **options,
             max_steps=int(train.steps),
             max_epochs=-1,
             logger=self._loggers(run_dir),
-            callbacks=[self._checkpointing(run_dir, train), *self.callbacks],
+            callbacks=[self._checkpointing(run_dir, train), guard.callback(), *self.callbacks],
             plugins=[atomic_checkpoint_io()],
             log_every_n_steps=max(1, int(train.log_every)),
             enable_progress_bar=bool(context.cfg.get("progress", True)),
@@ -381,9 +389,15 @@ class TTOTracker(Tracker):
             deterministic=False,
             default_root_dir=str(run_dir),
         )
-        with context.timer.stage("train"):
-            trainer.fit(module, datamodule=datamodule,
-                        ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
+        with context.timer.stage("train"), guard:
+            try:
+                trainer.fit(module, datamodule=datamodule,
+                            ckpt_path=str(ckpt_path) if ckpt_path else None, weights_only=True)
+            except BaseException as error:
+                if not guard.stopped_early(error):
+                    raise
+        guard.check(trainer, int(train.steps))
+        self.trained_steps = int(trainer.global_step)
         if module.nan_skipped:
             log.warning("%d training steps were skipped for a non-finite loss",
                         module.nan_skipped)
