@@ -12,6 +12,7 @@ from tapkit.components.base import WeightedConfig
 from tapkit.config import EvalConfig, OutputConfig
 from tapkit.data import config as data
 from tapkit.engine.config import LossConfig, Ramp, RenderConfig, TrainConfig
+from tapkit.engine.precision import PRECISIONS  # Lightning's names, and auto
 from tapkit.models.config import KMeansARAPConfig, RealNVPConfig
 from tapkit.preprocess.config import PreprocessConfig
 from tapkit.validate import (
@@ -24,10 +25,6 @@ from tapkit.validate import (
     positive,
     register_rules,
 )
-
-#: Lightning's precision names tapkit passes on (``auto``: tapkit picks one for the machine).
-PRECISIONS = ("auto", "32-true", "32", "64-true", "64", "bf16-mixed", "bf16", "16-mixed", "16",
-              "bf16-true", "16-true")
 
 #: Seeds Lightning's ``seed_everything`` takes; outside them it picks a random seed instead.
 SEED = Rule(lambda v: isinstance(v, int) and not isinstance(v, bool) and 0 <= v < 2**32,
@@ -74,6 +71,7 @@ register_rules(LossConfig, {
 
 register_rules(RenderConfig, {
     "samples_per_ray": _COUNT, "min_depth": finite(), "max_depth": finite(),
+    "correspondence_samples": at_least(1, integer=True, optional=True),
     "occlusion_epsilon": positive(optional=True),
 })
 

@@ -36,7 +36,8 @@ from typing import Any
 log = logging.getLogger(__name__)
 
 #: Precisions ``train.precision`` accepts (Lightning's names, plus ``auto``).
-PRECISIONS = ("auto", "32-true", "32", "bf16-mixed", "16-mixed", "64-true")
+PRECISIONS = ("auto", "32-true", "32", "64-true", "64", "bf16-mixed", "bf16", "16-mixed", "16",
+              "bf16-true", "16-true")
 #: An explicit precision measured this many times slower than fp32 gets a warning.
 SLOW_FACTOR = 3.0
 #: ``auto`` takes bf16 on the CPU only when bf16 GEMMs reach this share of fp32's rate
