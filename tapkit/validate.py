@@ -182,7 +182,11 @@ def structured(cls: type, node: Any, prefix: str) -> Any:
             # The rules first: a dataclass's own __post_init__ checks say less.
             values = OmegaConf.to_container(merged, resolve=True)
             for name, rule in rules_of(cls).items():
-                rule.check(f"{prefix}.{name}", values.get(name))
+                value = values.get(name)
+                if isinstance(value, float) and math.isnan(value):
+                    raise ConfigError(f"{prefix}.{name}=nan is not allowed: NaN is never a "
+                                      "setting")
+                rule.check(f"{prefix}.{name}", value)
             obj = OmegaConf.to_object(merged)
         except OmegaConfBaseException as error:
             key = getattr(error, "full_key", None) or ""
