@@ -6,9 +6,10 @@ component classes live in their own modules and are imported when a run builds t
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from tapkit.components.base import ComponentConfig
+from tapkit.tools.config import ToolMotionConfig
 
 # Flow supervisors -------------------------------------------------------------------------
 
@@ -142,3 +143,28 @@ class TTOConfig(ComponentConfig):
     # (tapkit.engine.inference.track_points). For runs trained with the layer prior
     # (loss.layers); needs a mask provider.
     layered_lift: bool = False
+
+
+@dataclass
+class ToolChainConfig(ComponentConfig):
+    """Instruments carried by their estimated 2-D motion (tapkit.tools.motion), tissue by the
+    flow chain on tissue-only flow, occlusion from the tool masks' depth order (issue 13)."""
+
+    name: str = "tool_chain"
+    motion: ToolMotionConfig = field(default_factory=ToolMotionConfig)  # the tool-motion estimate
+    query_radius_px: int = 2  # a query this close to an instance's mask is on that instrument
+    tool_occlusion_px: int = 2  # a tool point off its instance's mask grown by this is hidden (-1: off)
+    tissue_occlusion_px: int = 1  # a tissue point on the tool mask shrunk by this is hidden
+    fill_dilate_px: int = 3  # tissue flow: flow within this of a tool is replaced ...
+    fill_sigma_px: float = 12.0  # ... by a Gaussian average of the tissue flow around it
+    cycle_threshold: float = 3.0  # tissue flow chain: as flow_chain.cycle_threshold
+    relative_threshold: float = 0.05  # as flow_chain.relative_threshold
+    reacquire: bool = True  # as flow_chain.reacquire
+    batch_pairs: int = 8  # frame pairs per flow-supervisor call
+
+    def flow_chain_config(self) -> FlowChainConfig:
+        """The flow-chain options the tissue queries run with."""
+        return FlowChainConfig(
+            cycle_threshold=self.cycle_threshold, relative_threshold=self.relative_threshold,
+            reacquire=self.reacquire, batch_pairs=self.batch_pairs,
+        )

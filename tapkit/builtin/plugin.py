@@ -31,3 +31,5 @@ def tapkit_register_components(registry) -> None:
         "chained optical flow with a forward-backward occlusion test")
     add("tracker", "tto", c.TTOConfig, "tapkit.engine.tracker.TTOTracker",
         "test-time optimisation of a quasi-3-D canonical volume (OmniMotion, SurgMotion)")
+    add("tracker", "tool_chain", c.ToolChainConfig, "tapkit.trackers.tool_chain.ToolChainTracker",
+        "instruments by their estimated rigid motion from masks, tissue by chained flow")

@@ -1,0 +1,12 @@
+# @package _global_
+# Tool chain (issue 13): points on instruments carried by each instrument's 2-D similarity
+# motion, estimated from the tool masks (outline alignment) and the flow inside them (RANSAC);
+# tissue points by chained flow with the flow under the tools filled from the tissue around
+# them; occlusion from the masks (tools in front of tissue). Training-free, weight-free.
+#   python -m tapkit +method=tool_chain                      (the demo, with its masks)
+#   python -m tapkit +method=tool_chain data=video data.path=clip.mp4 mask=color
+defaults:
+  - override /tracker: tool_chain
+  - override /matcher: none
+  - override /mask: files
+  - override /rigidity: none

@@ -1,0 +1,29 @@
+"""Config of the tool-motion estimate (light: no cv2, no torch; the plugin module imports it)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass
+class ToolMotionConfig:
+    """Per-instrument 2-D motion from tool masks and flow (:mod:`tapkit.tools.motion`).
+
+    Pixel values are for the working frames; the defaults suit 320 px wide clips and scale
+    with ``min_area_fraction`` / the frame where noted.
+    """
+
+    min_area_fraction: float = 0.002  # mask components smaller than this share of the frame are noise
+    erode_px: int = 2  # flow is sampled this far inside the mask (edge flow mixes tissue in)
+    flow_stride: int = 2  # sample flow every this many pixels inside the mask
+    ransac_px: float = 1.5  # RANSAC inlier threshold of the flow similarity fit, px
+    flow_min_inliers: float = 0.5  # flow fit trusted as is only with this inlier share ...
+    flow_chamfer_slack: float = 0.5  # ... and an outline cost within this many px of the best
+    outline_points: int = 300  # outline points used by the silhouette alignment
+    chamfer_truncate: float = 8.0  # px: outline distances above this are outliers
+    coarse_truncate: float = 32.0  # px: the first alignment pass's truncation (fast motion)
+    border_px: int = 3  # outline within this of the frame border is the frame's, not the tool's
+    refine_iterations: int = 15  # Gauss-Newton iterations of the silhouette alignment
+    keyframe_every: int = 0  # re-align directly against the key frame every this many frames (0: off)
+    match_overlap: float = 0.2  # share of an instance's predicted mask a component must cover
+    max_jump_fraction: float = 0.35  # farthest centroid jump (share of max(W, H)) for an identity

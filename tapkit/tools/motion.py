@@ -1,0 +1,275 @@
+"""The tool-motion estimate: every instrument instance's 2-D similarity motion over a clip.
+
+Why a library object and not a registry kind: it is not swappable supervision but a
+deterministic function of two things runs already build (the mask provider and the flow
+supervisor), so a tracker that wants it makes one from its own config node
+(``tracker.motion``, :class:`~tapkit.tools.config.ToolMotionConfig`) -- ``tool_chain`` does,
+and the TTO engine can read it the same way -- without a new config group in every run.
+
+Per frame pair and instance, the motion is the more certain of two estimates
+(:mod:`tapkit.tools.similarity`): the flow inside the mask under RANSAC when most of it agrees
+(a sharp, textured instrument), else the outline alignment of the two masks started from the
+flow fit, the previous step's motion, no motion and the centroid shift (a blurred or fast
+instrument, whose silhouette the masks still give). Steps are chained into a transform from
+the instance's first frame to every frame, and every ``keyframe_every`` frames the chain is
+re-aligned directly against the last key frame's mask, which bounds the drift of the chain
+to what one alignment leaves.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from tapkit.errors import DataError
+from tapkit.tools import similarity as sim
+from tapkit.tools.config import ToolMotionConfig
+from tapkit.tools.instances import components, match_instances
+
+log = logging.getLogger(__name__)
+
+#: Sources of a step: where the instance first appears, flow RANSAC, outline alignment.
+FIRST, FLOW, OUTLINE = 0, 1, 2
+
+
+@dataclass
+class ToolMotion:
+    """The estimate for one clip.
+
+    Attributes:
+        masks: instance id (1-based) -> bool [T, H, W], the instance's pixels per frame (empty
+            where it is absent; two instances share the pixels where they overlap).
+        transforms: id -> float64 [T, 3, 3], the similarity from the instance's first frame to
+            frame t acting on (x, y) pixel columns; NaN where the instance is absent.
+        uncertainty: id -> float32 [T], px: the outline distance left by the step into frame t
+            (0 at the first frame, inf where absent).
+        source: id -> int8 [T], :data:`FIRST`, :data:`FLOW` or :data:`OUTLINE` (-1 absent).
+    """
+
+    masks: dict[int, np.ndarray] = field(default_factory=dict)
+    transforms: dict[int, np.ndarray] = field(default_factory=dict)
+    uncertainty: dict[int, np.ndarray] = field(default_factory=dict)
+    source: dict[int, np.ndarray] = field(default_factory=dict)
+
+    def present(self, instance: int) -> np.ndarray:
+        """bool [T]: frames where the instance is in view."""
+        return np.isfinite(self.transforms[instance][:, 0, 0])
+
+    def instance_at(self, t: np.ndarray, xy: np.ndarray, radius: int = 2) -> np.ndarray:
+        """The instance under each point (within ``radius`` px), 0 for none.
+
+        Args:
+            t: int [N] frames; xy: float [N, 2] (x, y) pixels.
+
+        Returns:
+            int64 [N].
+        """
+        out = np.zeros(len(t), np.int64)
+        best = np.full(len(t), np.inf)
+        for instance, masks in self.masks.items():
+            height, width = masks.shape[1:]
+            for frame in np.unique(t):
+                rows = np.flatnonzero(t == frame)
+                if not masks[frame].any():
+                    continue
+                dist = cv2.distanceTransform((~masks[frame]).astype(np.uint8), cv2.DIST_L2, 3)
+                px = np.clip(np.rint(xy[rows]).astype(np.int64), 0, [width - 1, height - 1])
+                d = dist[px[:, 1], px[:, 0]]
+                hit = (d <= radius) & (d < best[rows])
+                out[rows[hit]], best[rows[hit]] = instance, d[hit]
+        return out
+
+    def carry(self, instance: int, t: int, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Move points on an instance at frame t to every frame by the instance's motion.
+
+        Args:
+            instance: the instance id; t: the frame of ``xy``; xy: float [N, 2] (x, y).
+
+        Returns:
+            float32 [N, T, 2] positions (held at ``xy`` where the instance is absent) and
+            bool [T], the frames where the instance is present.
+        """
+        transforms = self.transforms[instance]
+        present = self.present(instance)
+        if not present[t]:
+            raise DataError(
+                f"ToolMotion.carry: instance {instance} is not in view at frame {t}",
+                hint="pick the instance with ToolMotion.instance_at at the query frame",
+            )
+        to_first = np.linalg.inv(transforms[t])
+        out = np.repeat(np.asarray(xy, np.float64)[:, None], len(transforms), axis=1)
+        for frame in np.flatnonzero(present):
+            out[:, frame] = sim.apply(transforms[frame] @ to_first, xy)
+        return out.astype(np.float32), present
+
+
+def estimate_tool_motion(
+    masks: np.ndarray, forward: np.ndarray, backward: np.ndarray, config: ToolMotionConfig
+) -> ToolMotion:
+    """Estimate every instrument instance's motion through a clip.
+
+    Args:
+        masks: bool [T, H, W], True on instruments.
+        forward: float32 [T-1, H, W, 2], flow t -> t+1; backward: float32 [T-1, H, W, 2],
+            t+1 -> t (:func:`tapkit.trackers.flow_chain.adjacent_flows`).
+        config: the estimate's options.
+
+    Returns:
+        The :class:`ToolMotion`.
+    """
+    masks = np.asarray(masks, bool)
+    if masks.ndim != 3 or forward.shape[:3] != (len(masks) - 1, *masks.shape[1:]):
+        raise DataError(
+            f"tool motion: masks [T, H, W] = {masks.shape} and flows [T-1, H, W, 2] = "
+            f"{forward.shape} do not match",
+            hint="give one mask per frame, at the working resolution of the flow",
+        )
+    num_frames, height, width = masks.shape
+    min_area = max(int(config.min_area_fraction * height * width), 10)
+    max_jump = config.max_jump_fraction * max(width, height)
+    state = _State(num_frames, (height, width))
+    for comp in components(masks[0], min_area):
+        state.start(0, comp)
+    for t in range(num_frames - 1):
+        guesses = {}
+        predicted = {}
+        for i in state.alive:
+            mask = state.motion.masks[i][t]
+            flow_fit, share = sim.fit_flow_similarity(
+                mask, forward[t], backward[t], config.erode_px, config.flow_stride,
+                config.ransac_px,
+            )
+            guesses[i] = (flow_fit, share)
+            moved = [state.velocity[i]] + ([flow_fit] if flow_fit is not None else [])
+            predicted[i] = np.any([_warp(mask, s) for s in moved], axis=0)
+        assigned, new = match_instances(
+            predicted, components(masks[t + 1], min_area), config.match_overlap, max_jump
+        )
+        for i in list(state.alive):
+            if i not in assigned:
+                state.alive.remove(i)  # left the view, or hidden: a later return is a new id
+                continue
+            flow_fit, share = guesses[i]
+            step, cost, source = _step(state.motion.masks[i][t], assigned[i], flow_fit, share,
+                                       state.velocity[i], config)
+            state.advance(i, t + 1, assigned[i], step, cost, source)
+            if config.keyframe_every and t + 1 - state.key[i] >= config.keyframe_every:
+                _realign_to_key(state, i, t + 1, config)
+        for comp in new:
+            state.start(t + 1, comp)
+    log.info(
+        "tool motion: %d instance(s); steps from flow %d, from the outline %d",
+        len(state.motion.masks),
+        sum(int((s == FLOW).sum()) for s in state.motion.source.values()),
+        sum(int((s == OUTLINE).sum()) for s in state.motion.source.values()),
+    )
+    return state.motion
+
+
+class _State:
+    """The estimate under construction and what the loop carries between frames."""
+
+    def __init__(self, num_frames: int, shape: tuple[int, int]) -> None:
+        self.num_frames, self.shape = num_frames, shape
+        self.motion = ToolMotion()
+        self.alive: list[int] = []
+        self.velocity: dict[int, np.ndarray] = {}
+        self.key: dict[int, int] = {}
+
+    def start(self, t: int, mask: np.ndarray) -> None:
+        i = len(self.motion.masks) + 1
+        m = self.motion
+        m.masks[i] = np.zeros((self.num_frames, *self.shape), bool)
+        m.transforms[i] = np.full((self.num_frames, 3, 3), np.nan)
+        m.uncertainty[i] = np.full(self.num_frames, np.inf, np.float32)
+        m.source[i] = np.full(self.num_frames, -1, np.int8)
+        m.masks[i][t], m.transforms[i][t] = mask, np.eye(3)
+        m.uncertainty[i][t], m.source[i][t] = 0.0, FIRST
+        self.alive.append(i)
+        self.velocity[i], self.key[i] = np.eye(3), t
+
+    def advance(self, i: int, t: int, mask: np.ndarray, step: np.ndarray, cost: float,
+                source: int) -> None:
+        m = self.motion
+        m.masks[i][t] = mask
+        m.transforms[i][t] = step @ m.transforms[i][t - 1]
+        m.uncertainty[i][t], m.source[i][t] = cost, source
+        self.velocity[i] = step
+
+
+def _warp(mask: np.ndarray, transform: np.ndarray) -> np.ndarray:
+    height, width = mask.shape
+    out = cv2.warpAffine(mask.astype(np.uint8), transform[:2], (width, height),
+                         flags=cv2.INTER_NEAREST, borderValue=0)
+    return out.astype(bool)
+
+
+def _step(
+    mask_a: np.ndarray,
+    mask_b: np.ndarray,
+    flow_fit: np.ndarray | None,
+    share: float,
+    velocity: np.ndarray,
+    config: ToolMotionConfig,
+) -> tuple[np.ndarray, float, int]:
+    """One instance's motion a -> b: (transform [3, 3], outline cost px, source)."""
+    points_a = sim.outline_points(mask_a, config.border_px, config.outline_points)
+    points_b = sim.outline_points(mask_b, config.border_px, config.outline_points)
+    distance_b = sim.outline_distance(mask_b)
+    field_a, _ = sim.distance_field(mask_a, config.chamfer_truncate)
+    field_b, grad_b = sim.truncated(distance_b, config.chamfer_truncate)
+    # Coarse to fine: a wide truncation first, so a guess 10-30 px off (fast motion) still
+    # feels the outline, then the working one, which ignores articulating parts.
+    wide_b, wide_grad_b = sim.truncated(distance_b, config.coarse_truncate)
+
+    def cost(s: np.ndarray) -> float:
+        return sim.chamfer_cost(s, points_a, field_b, points_b, field_a, config.border_px)
+
+    def refine(s: np.ndarray, wide: bool) -> np.ndarray:
+        if wide:
+            s = sim.refine_on_outline(s, points_a, wide_b, wide_grad_b, config.border_px,
+                                      config.refine_iterations)
+        return sim.refine_on_outline(s, points_a, field_b, grad_b, config.border_px,
+                                     config.refine_iterations)
+
+    starts = [velocity, sim.IDENTITY, sim.translation(_centroid(mask_b) - _centroid(mask_a))]
+    tip_a, tip_b = sim.tip(mask_a), sim.tip(mask_b)
+    if tip_a is not None and tip_b is not None:
+        starts.append(sim.translation(tip_b - tip_a))
+    if flow_fit is not None:
+        starts.append(flow_fit)
+    refined = [refine(s, wide) for s in starts for wide in (False, True)]
+    costs = [cost(s) for s in refined]
+    best = int(np.argmin(costs))
+    if flow_fit is not None and share >= config.flow_min_inliers:
+        flow_cost = cost(flow_fit)
+        if flow_cost <= costs[best] + config.flow_chamfer_slack:
+            return flow_fit, flow_cost, FLOW
+    return refined[best], costs[best], OUTLINE
+
+
+def _realign_to_key(state: _State, i: int, t: int, config: ToolMotionConfig) -> None:
+    """Re-estimate key -> t directly on the two outlines; keep it when it fits better."""
+    m = state.motion
+    key = state.key[i]
+    mask_key, mask_t = m.masks[i][key], m.masks[i][t]
+    chained = m.transforms[i][t] @ np.linalg.inv(m.transforms[i][key])
+    points_key = sim.outline_points(mask_key, config.border_px, config.outline_points)
+    points_t = sim.outline_points(mask_t, config.border_px, config.outline_points)
+    field_key, _ = sim.distance_field(mask_key, config.chamfer_truncate)
+    field_t, grad_t = sim.distance_field(mask_t, config.chamfer_truncate)
+    direct = sim.refine_on_outline(chained, points_key, field_t, grad_t, config.border_px,
+                                   config.refine_iterations)
+    before = sim.chamfer_cost(chained, points_key, field_t, points_t, field_key, config.border_px)
+    after = sim.chamfer_cost(direct, points_key, field_t, points_t, field_key, config.border_px)
+    if after < before - 0.1:
+        m.transforms[i][t] = direct @ m.transforms[i][key]
+    state.key[i] = t
+
+
+def _centroid(mask: np.ndarray) -> np.ndarray:
+    ys, xs = np.nonzero(mask)
+    return np.array([xs.mean(), ys.mean()]) if len(xs) else np.zeros(2)

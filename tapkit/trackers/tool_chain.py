@@ -1,0 +1,155 @@
+"""Tool chain: instruments carried by their estimated rigid motion, tissue by chained flow.
+
+A training-free tracker for surgical video (issue 13). A query on an instrument (on a tool
+mask at its query frame) moves with that instrument's 2-D similarity motion
+(:func:`tapkit.tools.motion.estimate_tool_motion`), forwards and backwards in time, so a point
+that enters at the border or is smeared by blur is carried by the whole instrument's motion
+and not by the texture at its pixel. It is occluded where its instrument is absent, where it
+leaves the frame, or where it falls off its instrument's mask (hidden by another one).
+
+A query on tissue is carried by the flow chain (:mod:`tapkit.trackers.flow_chain`), with the
+flow under the instruments replaced by the tissue flow around them: under a tool, the flow is
+the tool's, and a tissue point carried by it would leave with the tool. Instruments are in
+front of the tissue, so a tissue point on a tool mask is occluded.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import cv2
+import numpy as np
+
+from tapkit.builtin.config import ToolChainConfig
+from tapkit.components.tracker import Tracker
+from tapkit.errors import ConfigError
+from tapkit.tools.motion import ToolMotion, estimate_tool_motion
+from tapkit.trackers.flow_chain import FlowChainTracker, adjacent_flows
+from tapkit.types import Queries, Tracks
+
+log = logging.getLogger(__name__)
+
+
+def tissue_flow(flow: np.ndarray, tool: np.ndarray, dilate_px: int, sigma: float) -> np.ndarray:
+    """The flow with its values on (and just around) the tools replaced by the tissue's.
+
+    Normalised convolution: a Gaussian average of the flow outside the dilated tool mask,
+    divided by the same average of the outside indicator, fills the inside smoothly.
+
+    Args:
+        flow: float32 [H, W, 2]; tool: bool [H, W] the tool mask of the flow's source frame.
+
+    Returns:
+        float32 [H, W, 2].
+    """
+    if not tool.any():
+        return flow
+    m = tool.astype(np.uint8)
+    if dilate_px > 0:
+        m = cv2.dilate(m, np.ones((2 * dilate_px + 1,) * 2, np.uint8))
+    outside = (1 - m).astype(np.float32)
+    if outside.sum() == 0:
+        return flow
+    weight = cv2.GaussianBlur(outside, (0, 0), sigma)
+    filled = np.stack(
+        [cv2.GaussianBlur(flow[..., c] * outside, (0, 0), sigma) for c in range(2)], axis=-1
+    ) / np.maximum(weight, 1e-6)[..., None]
+    return np.where(m[..., None] > 0, filled, flow).astype(np.float32)
+
+
+class ToolChainTracker(Tracker):
+    """Tracker ``tool_chain``: tool-motion estimate for instruments, flow chain for tissue."""
+
+    def __init__(self, config: ToolChainConfig) -> None:
+        super().__init__(config)
+
+    def track(self, context, queries: Queries) -> Tracks:
+        clip = context.clip
+        mask_provider = context.build("mask")
+        if mask_provider is None:
+            raise ConfigError(
+                "tracker=tool_chain needs tool masks, but mask=none",
+                hint="set mask=files (the clip's masks), mask=color or mask=sam",
+            )
+        flow = context.build("flow")
+        with context.timer.stage("masks"):
+            masks = np.asarray(mask_provider(clip), bool)
+        with context.timer.stage("flow"):
+            forward, backward = adjacent_flows(flow, clip.frames, self.config.batch_pairs)
+        with context.timer.stage("tool_motion"):
+            motion = estimate_tool_motion(masks, forward, backward, self.config.motion)
+        with context.timer.stage("track"):
+            return self.track_with(queries, masks, forward, backward, motion)
+
+    def track_with(
+        self,
+        queries: Queries,
+        masks: np.ndarray,
+        forward: np.ndarray,
+        backward: np.ndarray,
+        motion: ToolMotion,
+    ) -> Tracks:
+        """Track from precomputed masks bool [T, H, W], adjacent flows [T-1, H, W, 2] each
+        direction and the tool-motion estimate."""
+        num_frames, height, width = masks.shape
+        instance = motion.instance_at(queries.t, queries.xy, self.config.query_radius_px)
+        xy = np.zeros((len(queries), num_frames, 2), np.float32)
+        score = np.zeros((len(queries), num_frames), np.float32)
+
+        tissue = np.flatnonzero(instance == 0)
+        if len(tissue):
+            fwd = np.stack([
+                tissue_flow(forward[t], masks[t], self.config.fill_dilate_px,
+                            self.config.fill_sigma_px)
+                for t in range(num_frames - 1)
+            ])
+            bwd = np.stack([
+                tissue_flow(backward[t], masks[t + 1], self.config.fill_dilate_px,
+                            self.config.fill_sigma_px)
+                for t in range(num_frames - 1)
+            ])
+            chain = FlowChainTracker(self.config.flow_chain_config())
+            tracks = chain.track_with_flows(queries.subset(tissue), fwd, bwd, (width, height))
+            xy[tissue], score[tissue] = tracks.xy, tracks.occlusion_score
+            under = self._on_mask(masks, tracks.xy, -self.config.tissue_occlusion_px)
+            score[tissue] = np.where(under, np.maximum(score[tissue], 2.0), score[tissue])
+
+        for k in np.unique(instance[instance > 0]):
+            rows = np.flatnonzero(instance == k)
+            for t in np.unique(queries.t[rows]):
+                sub = rows[queries.t[rows] == t]
+                carried, present = motion.carry(int(k), int(t), queries.xy[sub])
+                xy[sub] = carried
+                hidden = ~present[None, :] | self._outside(carried, width, height)
+                if self.config.tool_occlusion_px >= 0:
+                    off = ~self._on_mask(motion.masks[int(k)], carried,
+                                         self.config.tool_occlusion_px)
+                    hidden |= off & present[None, :]
+                hidden[:, t] = False
+                score[sub] = np.where(hidden, 2.0, 0.0)
+        return Tracks(xy=xy, occluded=score > 1.0, occlusion_score=score)
+
+    @staticmethod
+    def _outside(xy: np.ndarray, width: int, height: int) -> np.ndarray:
+        return (
+            (xy[..., 0] < -0.5) | (xy[..., 0] > width - 0.5)
+            | (xy[..., 1] < -0.5) | (xy[..., 1] > height - 0.5)
+        )
+
+    @staticmethod
+    def _on_mask(masks: np.ndarray, xy: np.ndarray, grow_px: int) -> np.ndarray:
+        """bool [N, T]: the point lies on the mask of its frame grown by ``grow_px`` (shrunk
+        when negative); points outside the frame are not on it."""
+        num_frames, height, width = masks.shape
+        out = np.zeros(xy.shape[:2], bool)
+        kernel = np.ones((2 * abs(grow_px) + 1,) * 2, np.uint8)
+        inside = ~ToolChainTracker._outside(xy, width, height)
+        px = np.clip(np.rint(xy).astype(np.int64), 0, [width - 1, height - 1])
+        for t in range(num_frames):
+            m = masks[t].astype(np.uint8)
+            if grow_px > 0:
+                m = cv2.dilate(m, kernel)
+            elif grow_px < 0:
+                m = cv2.erode(m, kernel)
+            out[:, t] = m[px[:, t, 1], px[:, t, 0]] > 0
+        return out & inside
