@@ -35,7 +35,7 @@ def test_conf_ships_inside_the_package():
 def test_every_method_composes(composer):
     for method in yaml_options("method"):
         cfg = composer([f"+method={method}"])
-        assert cfg.tracker.name in ("flow_chain", "tto")
+        assert cfg.tracker.name in ("flow_chain", "tool_chain", "tto")
         OmegaConf.to_container(cfg, resolve=True)
 
 

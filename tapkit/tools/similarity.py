@@ -187,16 +187,44 @@ def refine_on_outline(
         )
         h = jac.T @ jac
         step = -np.linalg.solve(h + 1e-3 * np.trace(h) / 4 * np.eye(4) + 1e-9 * np.eye(4), jac.T @ r)
-        theta, log_s = step[0] / scale, step[1] / scale
-        cos, sin = np.cos(theta), np.sin(theta)
-        rot = np.exp(log_s) * np.array([[cos, -sin], [sin, cos]])
-        update = np.eye(3)
-        update[:2, :2] = rot
-        update[:2, 2] = c - rot @ c + step[2:]
-        current = update @ current
-        if np.abs(step[2:]).max() < 0.01 and abs(theta) < 1e-4:
+        # Backtracking: a step must lower the one-sided cost and keep the motion plausible,
+        # or the fit can shrink the tool onto a piece of the other outline.
+        before = _one_sided(current, points_a, field_b, border_px, truncate)
+        for _ in range(4):
+            candidate = _small_similarity(step, scale, c) @ current
+            if plausible(candidate @ np.linalg.inv(start)) and (
+                _one_sided(candidate, points_a, field_b, border_px, truncate) < before
+            ):
+                break
+            step = step / 2
+        else:
+            break
+        current = candidate
+        if np.abs(step[2:]).max() < 0.01 and abs(step[0] / scale) < 1e-4:
             break
     return current
+
+
+def _small_similarity(step: np.ndarray, scale: float, centre: np.ndarray) -> np.ndarray:
+    """[3, 3] of (theta * scale, log s * scale, tx, ty) about ``centre``."""
+    theta, log_s = step[0] / scale, step[1] / scale
+    cos, sin = np.cos(theta), np.sin(theta)
+    rot = np.exp(log_s) * np.array([[cos, -sin], [sin, cos]])
+    out = np.eye(3)
+    out[:2, :2] = rot
+    out[:2, 2] = centre - rot @ centre + step[2:]
+    return out
+
+
+def _one_sided(transform, points_a, field_b, border_px, truncate) -> float:
+    """Mean truncated distance of a's outline mapped into b; points off the frame count as
+    truncated, so that pushing points out of view is not a way to lower it."""
+    height, width = field_b.shape
+    q = apply(transform, points_a)
+    keep = _inside(q, (width, height), border_px)
+    d = np.full(len(q), truncate)
+    d[keep] = _sample(field_b, q[keep])
+    return float(d.mean())
 
 
 def tip(mask: np.ndarray) -> np.ndarray | None:

@@ -1,0 +1,83 @@
+"""tool_chain: tool queries by their instrument's motion, tissue by flow, mask occlusion."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from tools.scenes import H, W, apply, pose, scene
+
+from tapkit.builtin.config import ToolChainConfig
+from tapkit.errors import ConfigError
+from tapkit.testing import TrackerContract
+from tapkit.tools.motion import estimate_tool_motion
+from tapkit.trackers.tool_chain import ToolChainTracker, tissue_flow
+from tapkit.types import Clip, Queries
+
+T = 8
+
+
+def entering_scene():
+    """A tool entering through the left border at 7 px/frame over still tissue (zero flow)."""
+    poses = [pose(0.0, -6.0 + 7.0 * t, 50.0) for t in range(T)]
+    masks, forward, backward, _ = scene([poses], textured_flow=False)
+    return poses, masks, forward, backward
+
+
+def test_tool_point_entering_is_carried_and_hidden_before_it_enters():
+    poses, masks, forward, backward = entering_scene()
+    config = ToolChainConfig()
+    motion = estimate_tool_motion(masks, forward, backward, config.motion)
+    local = np.array([[-30.0, 2.0]])  # on the shaft, in view from frame 4 on
+    first = next(t for t in range(T) if apply(poses[t], local)[0, 0] >= 0.5)
+    tissue_xy = np.array([[60.0, 50.0]])  # under the tool from frame ~5 on
+    queries = Queries(t=[first, 0], xy=np.concatenate([apply(poses[first], local), tissue_xy]))
+    tracks = ToolChainTracker(config).track_with(queries, masks, forward, backward, motion)
+    truth = np.stack([apply(p, local)[0] for p in poses])
+    visible = truth[:, 0] >= 0.5
+    assert np.abs(tracks.xy[0, visible] - truth[visible]).max() < 2.5
+    assert tracks.occluded[0, ~visible].all() and not tracks.occluded[0, visible].any()
+    # The tissue point stays put (zero tissue flow) and is hidden while a tool covers it.
+    np.testing.assert_allclose(tracks.xy[1], np.repeat(tissue_xy, T, axis=0), atol=1e-4)
+    covered = masks[:, 50, 60]
+    assert tracks.occluded[1, covered].all() and not tracks.occluded[1, ~covered].any()
+
+
+def test_tissue_flow_replaces_the_flow_on_tools_by_the_tissue_around_them():
+    flow = np.zeros((H, W, 2), np.float32)
+    flow[..., 0] = 1.5  # tissue moves right
+    tool = np.zeros((H, W), bool)
+    tool[30:50, 40:70] = True
+    flow[tool] = (20.0, -9.0)  # the tool's own, very different motion
+    filled = tissue_flow(flow, tool, dilate_px=3, sigma=8.0)
+    np.testing.assert_allclose(filled[tool], np.broadcast_to([1.5, 0.0], filled[tool].shape),
+                               atol=1e-3)
+    np.testing.assert_array_equal(filled[0, 0], flow[0, 0])
+
+
+class TestToolChainContract(TrackerContract):
+    components = {"flow": {"name": "dis"}, "matcher": {"name": "none"},
+                  "mask": {"name": "files"}}
+
+    def make_clip(self) -> Clip:
+        clip = super().make_clip()
+        masks = np.zeros(clip.frames.shape[:3], bool)
+        for t in range(len(masks)):  # a block moving with the texture, as a tool would
+            x = int(10 + self.shift[0] * t)
+            masks[t, 10:22, x : x + 14] = True
+        clip.masks = masks
+        return clip
+
+    def make_component(self):
+        return ToolChainTracker(ToolChainConfig())
+
+
+def test_no_masks_is_a_clear_error():
+    class Context:
+        clip = None
+
+        @staticmethod
+        def build(kind):
+            return None
+
+    with pytest.raises(ConfigError, match="mask=none"):
+        ToolChainTracker(ToolChainConfig()).track(Context(), Queries(t=[0], xy=[[0.0, 0.0]]))
