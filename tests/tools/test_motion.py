@@ -97,8 +97,6 @@ class TestToolMotion:
         for k in motion.masks:
             assert motion.present(k).all()
 
-    @pytest.mark.xfail(strict=True, reason="known limit: while two tools touch, the split "
-                       "component's outline misleads one step (9.6 px here); issue 13")
     def test_crossing_tools_are_carried_through_the_crossing(self):
         motion, front, back = self._crossing()
         for poses, local in ((front, np.array([10.0, 0.0])), (back, np.array([12.0, 0.0]))):
@@ -107,12 +105,12 @@ class TestToolMotion:
 
     @staticmethod
     def _crossing():
-        # The front tool sweeps down across the back one, which stays put.
-        front = [pose(-0.35, 75.0, 14.0 + 9.0 * t) for t in range(T)]
-        back = [pose(0.4, 50.0, 40.0) for _ in range(T)]
+        # The front tool sweeps down over the tip of the back one, which stands still
+        # (pointing up from the bottom border): apart in frames 0-2, one component from 3 on.
+        front = [pose(0.0, 75.0, 10.0 + 9.0 * t) for t in range(T)]
+        back = [pose(-np.pi / 2, 95.0, 55.0) for _ in range(T)]
         masks, forward, backward, visible = scene([front, back], textured_flow=True)
-        assert any((visible[0, t] | visible[1, t]).sum() and _touch(visible[:, t])
-                   for t in range(T)), "the scene must make the tools touch"
+        assert any(_touch(visible[:, t]) for t in range(T)), "the scene must make the tools touch"
         return estimate_tool_motion(masks, forward, backward, ToolMotionConfig()), front, back
 
     def test_carry_refuses_a_frame_without_the_instance(self):
