@@ -3,8 +3,8 @@
 Why a library object and not a registry kind: it is not swappable supervision but a
 deterministic function of two things runs already build (the mask provider and the flow
 supervisor), so a tracker that wants it makes one from its own config node
-(``tracker.motion``, :class:`~tapkit.tools.config.ToolMotionConfig`) -- ``tool_chain`` does,
-and the TTO engine can read it the same way -- without a new config group in every run.
+(``tracker.motion``, :class:`~tapkit.tools.config.ToolMotionConfig`) -- ``tool_chain`` does;
+the TTO engine does not use it yet -- without a new config group in every run.
 
 Per frame pair and instance, the motion is the more certain of two estimates
 (:mod:`tapkit.tools.similarity`): the flow inside the mask under RANSAC when most of it agrees
@@ -12,8 +12,8 @@ Per frame pair and instance, the motion is the more certain of two estimates
 flow fit, the previous step's motion, no motion and the centroid shift (a blurred or fast
 instrument, whose silhouette the masks still give). Steps are chained into a transform from
 the instance's first frame to every frame, and every ``keyframe_every`` frames the chain is
-re-aligned directly against the last key frame's mask, which bounds the drift of the chain
-to what one alignment leaves.
+re-aligned directly against the last key frame's mask (off by default: measured worse on the
+synthetic suite, where the silhouette changes between key frames; docs/methods.md).
 """
 
 from __future__ import annotations
