@@ -33,3 +33,5 @@ def tapkit_register_components(registry) -> None:
         "MFT: best of flows from reference frames t - 1, 2, 4 ... by forward-backward error")
     add("tracker", "tto", c.TTOConfig, "tapkit.engine.tracker.TTOTracker",
         "test-time optimisation of a quasi-3-D canonical volume (OmniMotion, SurgMotion)")
+    add("tracker", "tool_chain", c.ToolChainConfig, "tapkit.trackers.tool_chain.ToolChainTracker",
+        "instruments by their estimated rigid motion from masks, tissue by chained flow")
