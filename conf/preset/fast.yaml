@@ -1,23 +1,30 @@
 # @package _global_
 # CPU-sized (the default preset): the 40-frame 320x256 demo end to end (preprocessing,
-# training, inference) within 10 minutes on 2 CPU cores (docs/results.md has the measured
-# time: 9 min 28 s end to end, 0.65 s per step in the run): 800 steps, the rest is
-# preprocessing (~50 s), loading the flows (~15 s) and start-up. Widths 128, 8 pairs x 128
-# points x 16 samples, bf16 autocast (AVX-512 BF16 / AMX where the CPU has them).
+# training, inference) within 10 minutes on 2 CPU cores of either kind this project runs on,
+# in fp32 where the CPU has no native bf16 (AVX2-only, e.g. AMD EPYC) and in bf16 where it
+# has (AVX-512 BF16 / AMX): train.precision=auto decides (tapkit.engine.precision).
+# 600 steps of 8 pairs x 128 points x 6 samples per ray, widths 128. Measured fp32 steps on a
+# quiet 2-core AVX2 host (docs/results.md): 16 samples 2.17 s, 8 samples 0.91 s, 6 samples
+# 0.73 s, 4 samples 0.55 s; 800 steps at 16 samples were 27 min there. At equal cost on the
+# demo (docs/results.md, "Fast on every CPU"), 6 samples x 600 steps kept tissue AJ at 81 and
+# tools AJ at 17-20 of 800 x 16's; the demo's 10 tool points make tool AJ move by +-5 from
+# one setting to the next, so read the multi-clip table.
 # The learning rates are 10x the reference's, which are tuned for 100k steps: at 500 steps on
 # 20 demo frames omnimotion's tissue AJ is 36.9 at 1x, 73.8 at 5x, 78.5 at 10x (docs/results.md).
 #   python -m tapkit +method=surgmotion flow=dis matcher=sift mask=files
 #   python -m tapkit +method=omnimotion
+#   python -m tapkit +method=surgmotion render.samples_per_ray=16 train.steps=800 \
+#     train.interval_growth=0.04          (the previous preset: 2-3x the time)
 preprocess:
   matcher_pairs: budget
   match_budget: 300          # matched pairs (SIFT: ~70 ms per pair here)
 train:
   seed: ${seed}              # the run seed (top-level `seed`)
-  steps: 800
+  steps: 600
   pairs_per_step: 8
   points_per_pair: 128
   start_interval: 8
-  interval_growth: 0.04      # reaches the 40-frame demo's 39 frames at step 775
+  interval_growth: 0.055     # reaches the 40-frame demo's 39 frames at step 564
   lr_code: 0.01
   lr_deform: 0.001
   lr_field: 0.003
@@ -25,7 +32,7 @@ train:
   checkpoint_every: 200
   log_every: 25
 render:
-  samples_per_ray: 16
+  samples_per_ray: 6         # 3 in each of the tool and tissue depth layers
 loss:
   scene_flow_points: 32      # N / 4
 deformation:                 # realnvp sizes
