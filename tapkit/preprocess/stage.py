@@ -40,6 +40,7 @@ from tapkit.preprocess.integrity import reading, usable
 from tapkit.preprocess.matches import flow_consistent, match_schedule
 from tapkit.preprocess.pairs import FlowSchedule, flow_schedule
 from tapkit.preprocess.supervision import Supervision
+from tapkit.progress import format_duration
 from tapkit.types import Clip
 
 log = logging.getLogger(__name__)
@@ -52,15 +53,6 @@ PROGRESS_LOG_FRACTION = 0.1
 #: ... or when this many seconds have passed since the last line, whichever comes first.
 PROGRESS_LOG_SECONDS = 30.0
 _clock = time.monotonic  # the progress lines' clock (a module attribute so tests can move it)
-
-
-def _duration(seconds: float) -> str:
-    seconds = int(round(seconds))
-    if seconds >= 3600:
-        return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
-    if seconds >= 60:
-        return f"{seconds // 60}m{seconds % 60:02d}s"
-    return f"{seconds}s"
 
 
 class _Progress:
@@ -117,8 +109,8 @@ class _Progress:
             self.total,
             100.0 * self.done / max(1, self.total),
             rate,
-            _duration(elapsed),
-            _duration(left) if left != float("inf") else "unknown",
+            format_duration(elapsed),
+            format_duration(left),
         )
 
     def __enter__(self) -> _Progress:

@@ -90,4 +90,4 @@ class TestProgressLog:
 
     @pytest.mark.parametrize(("seconds", "text"), [(5, "5s"), (65, "1m05s"), (3600 + 120, "1h02m")])
     def test_duration(self, seconds, text):
-        assert stage_module._duration(seconds) == text
+        assert stage_module.format_duration(seconds) == text
