@@ -5,10 +5,9 @@
 # has (AVX-512 BF16 / AMX): train.precision=auto decides (tapkit.engine.precision).
 # 600 steps of 8 pairs x 128 points x 6 samples per ray, widths 128. Measured fp32 steps on a
 # quiet 2-core AVX2 host (docs/results.md): 16 samples 2.17 s, 8 samples 0.91 s, 6 samples
-# 0.73 s, 4 samples 0.55 s; 800 steps at 16 samples were 27 min there. At equal cost on the
-# demo (docs/results.md, "Fast on every CPU"), 6 samples x 600 steps kept tissue AJ at 81 and
-# tools AJ at 17-20 of 800 x 16's; the demo's 10 tool points make tool AJ move by +-5 from
-# one setting to the next, so read the multi-clip table.
+# 0.73 s, 4 samples 0.55 s; 800 steps at 16 samples were 27 min there, 600 x 6 is 8 min 15 s.
+# On four synthetic clips (docs/results.md, "Fast on every CPU") it gives tools / tissue AJ
+# 7.0 / 76.1 against 800 x 16's 8.4 / 79.3: the price of 10 minutes on an AVX2 laptop.
 # The learning rates are 10x the reference's, which are tuned for 100k steps: at 500 steps on
 # 20 demo frames omnimotion's tissue AJ is 36.9 at 1x, 73.8 at 5x, 78.5 at 10x (docs/results.md).
 #   python -m tapkit +method=surgmotion flow=dis matcher=sift mask=files
