@@ -91,10 +91,10 @@ def forward_pairs(
     )
     rgb = R.composite(weights, colour.to(weights.dtype))
 
+    if layer is not None and layer_split is None:
+        raise ValueError("forward_pairs: layer needs layer_split")
     top = render.correspondence_samples
     if top is not None and 0 < int(top) < k:
-        if layer is not None and layer_split is None:
-            raise ValueError("forward_pairs: layer needs layer_split")
         return _top_sample_correspondence(
             model, batch, render, int(top), depths, samples_i, canonical, weights, rgb,
             None if layer is None else R.layer_samples(depths, layer, layer_split),
@@ -108,31 +108,41 @@ def forward_pairs(
     weights = weights * in_depth.to(weights.dtype)
     corr = weights
     if layer is not None:
-        if layer_split is None:
-            raise ValueError("forward_pairs: layer needs layer_split")
         # The ray's weights on the point's own layer, rescaled to the ray's total. (Not the
         # layer rendered on its own, as inference does: measured this way, docs/methods.md.)
         corr = R.restrict_to_layer(weights, R.layer_samples(depths, layer, layer_split))
+    return _outputs(batch, render, corr, samples_i, samples_j, depths, weights, canonical, rgb)
+
+
+def _outputs(
+    batch: PairBatch,
+    render: RenderConfig,
+    corr: torch.Tensor,
+    samples_i: torch.Tensor,
+    samples_j: torch.Tensor,
+    depths: torch.Tensor,
+    weights: torch.Tensor,
+    canonical: torch.Tensor,
+    rgb: torch.Tensor,
+    corr_index: torch.Tensor | None = None,
+) -> PairOutputs:
+    """Step 4 of :func:`forward_pairs`: composite the mapped samples with the
+    correspondence weights ``corr`` [B, N, M] (M = K, or the chosen samples), project."""
     x_j = R.composite(corr, samples_j, renormalize=render.renormalize)
     x_i = R.composite(corr, samples_i, renormalize=render.renormalize)
-    xy_j, _ = R.project(x_j, height, width)
-
+    xy_j, _ = R.project(x_j, batch.height, batch.width)
     return PairOutputs(
         xy_j=xy_j,
         x_i=x_i,
         x_j=x_j,
-        in_range=R.in_frame(xy_j, height, width),
+        in_range=R.in_frame(xy_j, batch.height, batch.width),
         depths=depths,
         weights=weights,
         samples_j=samples_j,
         canonical=canonical,
         rgb=rgb,
+        corr_index=corr_index,
     )
-
-
-def _gather_samples(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
-    """values [B, N, K, C] at index long [B, N, M] along K: [B, N, M, C]."""
-    return values.gather(2, index[..., None].expand(*index.shape, values.shape[-1]))
 
 
 def _top_sample_correspondence(
@@ -165,11 +175,10 @@ def _top_sample_correspondence(
     (the mapped samples only), ``corr_index`` [B, N, M] says which they are.
     """
     num_pairs, num_points, _ = weights.shape
-    height, width = batch.height, batch.width
     corr = weights if keep is None else R.restrict_to_layer(weights, keep)
     index = corr.detach().topk(top, dim=-1).indices.sort(dim=-1).values  # depth order
     samples_j = model.from_canonical(
-        _gather_samples(canonical, index).reshape(num_pairs, num_points * top, 3),
+        R.gather_samples(canonical, index).reshape(num_pairs, num_points * top, 3),
         batch.frames_j,
     ).reshape(num_pairs, num_points, top, 3)
     depth_j = samples_j[..., 2]
@@ -177,21 +186,8 @@ def _top_sample_correspondence(
     chosen = corr.gather(2, index)
     scale = corr.sum(dim=-1, keepdim=True) / chosen.sum(dim=-1, keepdim=True).clamp_min(1e-10)
     corr_top = chosen * in_depth * scale
-    x_j = R.composite(corr_top, samples_j, renormalize=render.renormalize)
-    x_i = R.composite(corr_top, _gather_samples(samples_i, index), renormalize=render.renormalize)
-    xy_j, _ = R.project(x_j, height, width)
     # The distortion loss sees every sample's weight; the ones mapped out of the depth range
     # get 0 there, as in the full pass (the others are not known to leave it).
     masked = weights.scatter(2, index, weights.gather(2, index) * in_depth)
-    return PairOutputs(
-        xy_j=xy_j,
-        x_i=x_i,
-        x_j=x_j,
-        in_range=R.in_frame(xy_j, height, width),
-        depths=depths,
-        weights=masked,
-        samples_j=samples_j,
-        canonical=canonical,
-        rgb=rgb,
-        corr_index=index,
-    )
+    return _outputs(batch, render, corr_top, R.gather_samples(samples_i, index), samples_j,
+                    depths, masked, canonical, rgb, corr_index=index)

@@ -37,7 +37,7 @@ from tapkit.engine import losses as Lo
 from tapkit.engine.batch import PairBatch, PairOutputs
 from tapkit.engine.config import LossConfig, RenderConfig, TrainConfig
 from tapkit.engine.forward import forward_pairs
-from tapkit.engine.render import lift
+from tapkit.engine.render import gather_samples, lift
 from tapkit.engine.sampling import batch_generator, batch_seed
 from tapkit.engine.schedule import lr_decay_period
 from tapkit.errors import TapkitError
@@ -136,7 +136,7 @@ class TTOModule(L.LightningModule):
             if out.corr_index is not None:  # only the samples that carry the correspondence
                 index = out.corr_index[:, :m]
                 depths = depths.gather(2, index)
-                canonical = canonical.gather(2, index[..., None].expand(*index.shape, 3))
+                canonical = gather_samples(canonical, index)
             samples_i = lift(batch.xy_i[:, :m], depths, batch.height, batch.width)
             terms["scene_flow"] = Lo.scene_flow_smoothness(
                 self.model, canonical, samples_i, batch.frames_i, self.model.num_frames, drop,

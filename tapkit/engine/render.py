@@ -285,3 +285,12 @@ def restrict_to_layer(
         total = weights.sum(dim=-1, keepdim=True)
     kept = torch.where(keep, weights + 1e-6, 0.0)
     return kept * (total / kept.sum(dim=-1, keepdim=True))
+
+
+def gather_samples(values: torch.Tensor, index: torch.Tensor) -> torch.Tensor:
+    """Some samples of each ray: values [B, N, K, C] at index long [B, N, M] along K.
+
+    Returns:
+        [B, N, M, C].
+    """
+    return values.gather(2, index[..., None].expand(*index.shape, values.shape[-1]))
