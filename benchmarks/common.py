@@ -37,22 +37,13 @@ CPU_FLAGS = ("avx2", "avx512f", "avx512_bf16", "amx_tile", "amx_bf16")
 
 
 def cpu_model() -> dict[str, Any]:
-    """The CPU's model name and the GEMM-relevant flags, from ``/proc/cpuinfo`` (Linux)."""
-    model, flags = platform.processor() or platform.machine(), set()
-    try:
-        text = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return {"model": model, "flags": []}
-    for line in text.splitlines():
-        key, _, value = line.partition(":")
-        key = key.strip()
-        if key == "model name" and value.strip():
-            model = value.strip()
-        elif key == "flags":
-            flags = set(value.split())
-        if key == "flags":  # the first processor's block is enough
-            break
-    return {"model": model, "flags": [f for f in CPU_FLAGS if f in flags]}
+    """The CPU's model name and the GEMM-relevant flags, from ``/proc/cpuinfo`` (Linux),
+    read as ``train.precision=auto``'s probe reads them."""
+    from tapkit.engine.precision import cpu_model_and_flags
+
+    model, flags = cpu_model_and_flags()
+    present = set(flags.split())
+    return {"model": model, "flags": [f for f in CPU_FLAGS if f in present]}
 
 
 def memory_gib() -> float | None:

@@ -73,8 +73,9 @@ class PrecisionChoice:
     probe: dict[str, Any] | None = None
 
 
-def _cpu_model() -> tuple[str, str]:
-    """(model name, flags) from /proc/cpuinfo (platform strings elsewhere)."""
+def cpu_model_and_flags() -> tuple[str, str]:
+    """(model name, flags as one space-separated string) of the first processor in
+    /proc/cpuinfo (the platform's processor name and no flags elsewhere)."""
     try:
         text = Path("/proc/cpuinfo").read_text(errors="replace")
     except OSError:
@@ -95,7 +96,7 @@ def machine_key() -> str:
     the environment overrides of the CPU code path."""
     import torch
 
-    model, flags = _cpu_model()
+    model, flags = cpu_model_and_flags()
     parts = {
         "probe": PROBE_VERSION,
         "cpu": model,
