@@ -98,8 +98,8 @@ class SIFTMatcher(Matcher):
     """
 
     #: Frames whose features are kept (an LRU): preprocessing matches each frame against many
-    #: others, so detecting once per frame instead of twice per pair cuts the matching stage
-    #: ~10x (300 pairs of a 40-frame clip: 80 detections instead of 600).
+    #: others, so each frame is detected once instead of twice per pair (the demo's 300 pairs
+    #: of 40 frames: 40 detections instead of 600; the stage took 12 s on a quiet AVX2 host).
     FEATURE_CACHE_FRAMES = 256
 
     def __init__(self, config: SIFTConfig, device: str = "cpu") -> None:

@@ -39,9 +39,8 @@ class RenderConfig:
     #                                        the reference's 1.1 * depth range / K)
     correspondence_samples: int | None = None  # training: map only each ray's M highest-
     #     weight samples to frame j (null: all K, the reference). Density and colour still
-    #     see all K; the M carry the ray's whole weight. Mapping to frame j is ~40 % of a step
-    #     (engine/forward.py); with K=16, M=4 a step costs about what K=8 does while the tool
-    #     layer keeps its 8 depth samples.
+    #     see all K; the M carry the ray's whole weight. Fast-preset step, fp32, 2-core
+    #     AVX2 host: K=16 2.17 s, K=16 M=4 1.21 s, K=8 0.91 s (docs/results.md).
 
 
 @dataclass
