@@ -28,6 +28,11 @@ allow_custom_targets: false   # allow `<kind>._target_=pkg.Class` outside the re
 # The run dir is named from the choices and overrides (no timestamp), so rerunning the same
 # command finds its checkpoints and resumes; a finished run only redoes inference.
 hydra:
+  output_subdir: null   # <run dir>/.hydra/ is written atomically by tapkit's callback instead
+  callbacks:
+    save_config:
+      _target_: tapkit.hydra_callbacks.SaveConfigAtomically
+      subdir: .hydra
   run:
     dir: outputs/${hydra:runtime.choices.method}/${hydra:runtime.choices.data}/${tapkit_run_name:${hydra:job.override_dirname}}
   sweep:

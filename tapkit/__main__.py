@@ -207,15 +207,12 @@ def _run_hydra(argv: list[str]) -> int:
 
     @hydra.main(version_base="1.3", config_path=str(conf_dir()), config_name="config")
     def task(cfg: DictConfig) -> float | None:
-        from tapkit.components.device import check_devices
         from tapkit.engine.interrupt import TrainingInterrupted
         from tapkit.pipeline import run_pipeline
-        from tapkit.validate import validate_run
 
         status["started"] = True
         try:
-            validate_run(cfg, host.registry)  # every setting, before anything is read
-            check_devices(cfg)  # before the clip is read or preprocessed
+            # Validation and the device check come first inside: nothing is read before.
             result = run_pipeline(cfg, host)
         except TrainingInterrupted as stopped:
             # Nothing was written as a result; the checkpoint is kept for the rerun.
@@ -231,45 +228,27 @@ def _run_hydra(argv: list[str]) -> int:
             return None
         return result
 
-    import hydra.core.utils as hydra_utils
-
     saved_argv, saved_full_error = sys.argv, os.environ.get("HYDRA_FULL_ERROR")
-    saved_save_config = getattr(hydra_utils, "_save_config", None)  # Hydra 1.3's helper
     sys.argv = [saved_argv[0] if saved_argv else "tapkit", *argv]
     # Hydra would print its own trimmed traceback and exit 1; let main() report instead.
     os.environ["HYDRA_FULL_ERROR"] = "1"
-    if saved_save_config is not None:
-        hydra_utils._save_config = _save_config_atomically
     try:
         task()
     except OSError as error:
         if status.get("started") or user_error(error) is not None:
             raise
-        # Hydra creates the run dir (and writes .hydra/ into it) before the job starts.
+        # Hydra creates the run dir before the job starts.
         raise ConfigError(
             f"cannot create the run dir {error.filename or ''}: {error.strerror or error}",
             hint="choose another run dir (hydra.run.dir=...); a file may be in the way",
         ) from None
     finally:
         sys.argv = saved_argv
-        if saved_save_config is not None:
-            hydra_utils._save_config = saved_save_config
         if saved_full_error is None:
             os.environ.pop("HYDRA_FULL_ERROR", None)
         else:
             os.environ["HYDRA_FULL_ERROR"] = saved_full_error
     return status["code"]
-
-
-def _save_config_atomically(cfg: Any, filename: str, output_dir: Path) -> None:
-    """Hydra's ``_save_config`` (``<run dir>/.hydra/{config,hydra,overrides}.yaml``), written
-    through a temporary file: a full disk leaves no empty or half-written file behind, and is
-    one clear :class:`DataError`."""
-    from omegaconf import OmegaConf
-
-    from tapkit.data.atomic import atomic_write_text
-
-    atomic_write_text(Path(output_dir) / filename, OmegaConf.to_yaml(cfg))
 
 
 if __name__ == "__main__":

@@ -238,7 +238,6 @@ def track(video: Any = None, queries: Any = None, method: str | None = "surgmoti
     from omegaconf import open_dict, read_write
 
     from tapkit.__main__ import user_error
-    from tapkit.components.device import check_devices
     from tapkit.pipeline import run_pipeline
     from tapkit.plugins import get_host
     from tapkit.progress import listening
@@ -267,7 +266,6 @@ def track(video: Any = None, queries: Any = None, method: str | None = "surgmoti
         stack.enter_context(listening(listener))
         if shown:
             stack.enter_context(_progress_lines_shown())
-        check_devices(cfg)
         cache_dir = Path(str(cfg.cache_dir)).expanduser()
         clip = _in_memory_clip(cfg, video, queries, masks, cache_dir)
         run_pipeline(cfg, host, run_dir=run_dir, clip=clip)

@@ -9,14 +9,16 @@ primary config, methods, data sources, presets, trainers, experiments and Hydra 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from hydra.core.config_store import ConfigStore
 
-from tapkit.engine.config import LossConfig, RenderConfig, TrainConfig
+from tapkit.engine.config import LossOptions, RenderConfig, TrainConfig
 from tapkit.plugins import PluginHost
+from tapkit.registry import BUILT_FROM_NODES, Registry
 
 
 @dataclass
@@ -44,10 +46,21 @@ def _preprocess_schema() -> type:
     return PreprocessConfig
 
 
+def loss_schema(registry: Registry) -> type:
+    """The ``loss`` node's dataclass: :class:`LossOptions` plus one field per registered loss
+    term (``loss.<term>``, its config dataclass), so a plugin's term is configured like a
+    built-in one (``loss.<term>.value=1``) and an unknown key is still a composition error."""
+    fields = [(name, registry.get("loss", name).config,
+               field(default_factory=registry.get("loss", name).config))
+              for name in registry.names_in_order("loss")]
+    return dataclasses.make_dataclass("LossSchema", fields, bases=(LossOptions,))
+
+
 def register_configs(host: PluginHost, store: ConfigStore | None = None) -> None:
     """Put the schema and every registered component into Hydra's ConfigStore."""
     store = store or ConfigStore.instance()
     register_resolvers()
+    loss_type = loss_schema(host.registry)
 
     @dataclass
     class Schema:
@@ -67,7 +80,6 @@ def register_configs(host: PluginHost, store: ConfigStore | None = None) -> None
         tracker: Any = None
         trainer: Any = None
         train: TrainConfig = field(default_factory=TrainConfig)
-        loss: LossConfig = field(default_factory=LossConfig)
         render: RenderConfig = field(default_factory=RenderConfig)
         preprocess: _preprocess_schema() = field(  # type: ignore[valid-type]
             default_factory=_preprocess_schema()
@@ -75,9 +87,13 @@ def register_configs(host: PluginHost, store: ConfigStore | None = None) -> None
         eval: EvalConfig = field(default_factory=EvalConfig)
         output: OutputConfig = field(default_factory=OutputConfig)
 
-    store.store(name="tapkit_schema", node=Schema)
+    # The loss node's type is made from the registry (a real type, not an annotation string).
+    schema = dataclasses.make_dataclass(
+        "Schema", [("loss", loss_type, field(default_factory=loss_type))], bases=(Schema,))
+    store.store(name="tapkit_schema", node=schema)
     for spec in host.registry.specs():
-        store.store(group=spec.kind, name=spec.name, node=spec.config, provider=spec.plugin)
+        if spec.kind in BUILT_FROM_NODES:  # loss terms are fields of the loss node instead
+            store.store(group=spec.kind, name=spec.name, node=spec.config, provider=spec.plugin)
 
 
 def run_name(override_dirname: str) -> str:

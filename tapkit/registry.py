@@ -26,6 +26,19 @@ KINDS: dict[str, str] = {
     "deformation": "deformation model: frame <-> canonical bijection and canonical field",
     "rigidity": "rigidity prior on lifted 3-D tool points",
     "tracker": "a complete tracking method (test-time optimisation or a direct tracker)",
+    "loss": "a loss term of test-time optimisation (its weight schedule, sampling and compute)",
+}
+
+#: Kinds built from the config node of the same name (``flow: {name: dis, ...}``); the
+#: ``loss`` node holds one node per registered term instead (``loss.<term>``).
+BUILT_FROM_NODES = ("flow", "matcher", "mask", "deformation", "rigidity", "tracker")
+#: Kinds that supervise test-time optimisation from the clip: built once per run, given the
+#: run's device, and recorded with ``checkpoint: "none"`` when weight-free.
+SUPERVISORS = ("flow", "matcher", "mask")
+#: Run-time arguments each kind's constructor takes besides its config.
+RUNTIME_ARGS: dict[str, tuple[str, ...]] = {
+    "flow": ("device",), "matcher": ("device",), "mask": ("device",),
+    "deformation": ("num_frames",),
 }
 
 
@@ -120,6 +133,12 @@ class Registry:
                 "`python -m tapkit plugins` lists them with their plugins",
             ) from None
 
+    def names_in_order(self, kind: str) -> list[str]:
+        """The registered names of a kind in registration order (built-ins first): the order
+        the engine sums loss terms in, which fixes the float sum."""
+        self._check_kind(kind)
+        return list(self._specs[kind])
+
     def specs(self) -> list[ComponentSpec]:
         return [spec for kind in KINDS for spec in self._specs[kind].values()]
 
@@ -129,12 +148,14 @@ class Registry:
 
     # Building -----------------------------------------------------------------------------
 
-    def config_of(self, kind: str, node: Any) -> Any:
+    def config_of(self, kind: str, node: Any, key: str | None = None) -> Any:
         """Validate a config node (dict, DictConfig or dataclass) into its dataclass.
 
         The node's ``name`` selects the component. Unknown fields and wrong types are
-        reported with the component and field named.
+        reported with the component and field named; ``key`` is the node's place in the
+        composed config (default: the kind, e.g. ``flow``; a loss term: ``loss.<term>``).
         """
+        key = key or kind
         if dataclasses.is_dataclass(node) and not isinstance(node, type):
             return node
         if isinstance(node, DictConfig):
@@ -165,7 +186,7 @@ class Registry:
                               hint=f"its options are: {', '.join(sorted(fields))}") from None
         # The same checks for every component, a plugin's included: its rules and its
         # dataclass's validate() (tapkit.validate).
-        validate_object(config, kind)
+        validate_object(config, key)
         return config
 
     def build(self, kind: str, node: Any, **kwargs: Any) -> Any:

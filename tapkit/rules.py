@@ -11,10 +11,12 @@ from tapkit.builtin import config as builtin
 from tapkit.components.base import WeightedConfig
 from tapkit.config import EvalConfig, OutputConfig
 from tapkit.data import config as data
-from tapkit.engine.config import LossConfig, Ramp, RenderConfig, TrainConfig
+from tapkit.engine import config as engine
+from tapkit.engine.config import Ramp, RenderConfig, TrainConfig
 from tapkit.engine.precision import PRECISIONS  # Lightning's names, and auto
 from tapkit.models.config import KMeansARAPConfig, RealNVPConfig
 from tapkit.preprocess.config import PreprocessConfig
+from tapkit.trackers import config as trackers
 from tapkit.validate import (
     Rule,
     at_least,
@@ -61,17 +63,21 @@ register_rules(TrainConfig, {
 
 register_rules(Ramp, {"value": _WEIGHT, "start": at_least(0), "end": at_least(0)})
 
-register_rules(LossConfig, {
-    "flow": _WEIGHT, "depth_range": _WEIGHT, "scene_flow": _WEIGHT, "sphere": _WEIGHT,
-    "scene_flow_points": _COUNT, "layer_split": finite(optional=True),
-    "layer_margin": at_least(0), "match_fraction": _SHARE,
-    "flow_validity": one_of(("and", "or")), "mask_loss": one_of(("distance", "reference")),
-    "mask_tissue_weight": _WEIGHT, "mask_margin": at_least(0),
-})
+# Loss terms: every weight is a finite number, schedules are fractions of train.steps.
+register_rules(engine.TermConfig, {"value": _WEIGHT})
+register_rules(engine.RampedTermConfig, {"start": at_least(0), "end": at_least(0)})
+register_rules(engine.FlowTermConfig, {"validity": one_of(("and", "or"))})
+register_rules(engine.FlowGradTermConfig, {"validity": one_of(("and", "or"))})
+register_rules(engine.SceneFlowTermConfig, {"points": _COUNT})
+register_rules(engine.MaskTermConfig, {"form": one_of(("distance", "reference")),
+                                       "tissue_weight": _WEIGHT, "margin": at_least(0)})
+register_rules(engine.LayersTermConfig, {"margin": at_least(0)})
+register_rules(engine.LongTermTermConfig, {"match_fraction": _SHARE})
 
 register_rules(RenderConfig, {
     "samples_per_ray": _COUNT, "min_depth": finite(), "max_depth": finite(),
     "correspondence_samples": at_least(1, integer=True, optional=True),
+    "layer_split": finite(optional=True),
     "occlusion_epsilon": positive(optional=True),
 })
 
@@ -149,9 +155,9 @@ register_rules(builtin.ColorMasksConfig, {
     "max_saturation": _SHARE, "min_value": _SHARE, "max_redness": between(-1, 1),
     "open_radius": _NON_NEGATIVE_INT, "close_radius": _NON_NEGATIVE_INT,
     "min_area_fraction": _SHARE, "temporal_window": _COUNT, "work_width": _NON_NEGATIVE_INT})
-register_rules(builtin.FlowChainConfig, {
+register_rules(trackers.FlowChainConfig, {
     "cycle_threshold": positive(), "relative_threshold": at_least(0), "batch_pairs": _COUNT})
-register_rules(builtin.TTOConfig, {
+register_rules(trackers.TTOConfig, {
     "occlusion_threshold": between(0, 1), "query_batch": _COUNT,
     "mask_occlusion": one_of(("off", "tissue", "all")), "mask_occlusion_px": _NON_NEGATIVE_INT})
 register_rules(RealNVPConfig, {

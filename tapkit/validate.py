@@ -199,53 +199,98 @@ def structured(cls: type, node: Any, prefix: str) -> Any:
     return obj
 
 
-def validate_run(cfg: Any, registry: Any) -> None:
+@dataclass(frozen=True)
+class ValidConfig:
+    """The composed config of a run as typed objects, each validated once
+    (:func:`validate_run`): what :class:`~tapkit.pipeline.settings.RunSettings` is made of."""
+
+    components: dict[str, Any]  # kind -> its config dataclass (a custom target: its node)
+    loss_terms: tuple[Any, ...]  # the loss terms' configs, in registration order
+    drop_max: bool
+    data: Any  # tapkit.data.config.DataConfig, or None
+    train: Any  # tapkit.engine.config.TrainConfig
+    render: Any  # tapkit.engine.config.RenderConfig
+    preprocess: Any  # tapkit.preprocess.config.PreprocessConfig
+    eval: Any  # tapkit.config.EvalConfig
+    output: Any  # tapkit.config.OutputConfig
+    trainer: dict[str, Any]  # the trainer node's options
+
+
+def validate_run(cfg: Any, registry: Any) -> ValidConfig:
     """Validate the whole composed config of a run (``python -m tapkit`` or the API) before
-    anything is read: every component node through the registry (its dataclass, rules and
-    ``validate()``), ``data``, ``train``/``loss``/``render``, ``preprocess``, ``eval``,
+    anything is read, and return it as typed objects: every component node through the
+    registry (its dataclass, rules and ``validate()``), every loss term's node (``loss.<term>``,
+    one per registered term), ``data``, ``train``/``render``, ``preprocess``, ``eval``,
     ``output``, the ``trainer`` node and the top-level keys.
 
     Raises:
         ConfigError: the first bad value, naming its key, the value and what is allowed.
     """
+    from omegaconf import DictConfig, OmegaConf
+
     from tapkit.config import EvalConfig, OutputConfig
     from tapkit.data.config import data_config_from
-    from tapkit.engine.config import LossConfig, RenderConfig, TrainConfig
+    from tapkit.engine.config import RenderConfig, TrainConfig
     from tapkit.preprocess.config import PreprocessConfig
+    from tapkit.registry import BUILT_FROM_NODES
     from tapkit.rules import SEED
-    from tapkit.run import COMPONENT_KINDS
 
     SEED.check("seed", cfg.get("seed", 0))
-    for kind in COMPONENT_KINDS:
+    components: dict[str, Any] = {}
+    for kind in BUILT_FROM_NODES:
         node = cfg.get(kind)
         if node is None:
             continue
         if "_target_" in node and cfg.get("allow_custom_targets", False):
-            continue  # the user's own class: built as given (tapkit.run.RunContext)
-        registry.config_of(kind, node)  # validates (Registry.config_of -> validate_object)
-    if cfg.get("data") is not None:
-        validate_object(data_config_from(cfg.data), "data")
+            components[kind] = node  # the user's own class, built as given
+            continue
+        components[kind] = registry.config_of(kind, node)  # validate_object included
+    loss = cfg.get("loss")
+    loss = OmegaConf.to_container(loss, resolve=True) if isinstance(loss, DictConfig) else (
+        dict(loss or {}))
+    terms = []
+    for name in registry.names_in_order("loss"):
+        node = dict(loss.pop(name, None) or {})
+        if node.setdefault("name", name) != name:
+            raise ConfigError(f"loss.{name}.name={node['name']!r} is not allowed: a term's "
+                              f"name is its key (loss.{name})")
+        terms.append(registry.config_of("loss", node, key=f"loss.{name}"))
+    drop_max = loss.pop("drop_max", True)
+    if loss:
+        key = sorted(loss)[0]
+        raise ConfigError(f"loss.{key}: no loss term {key!r} is registered",
+                          hint=f"the terms are: {', '.join(registry.names_in_order('loss'))} "
+                          "(and loss.drop_max); a plugin registers more (docs/plugins.md)")
+    if not isinstance(drop_max, bool):
+        raise ConfigError(f"loss.drop_max={drop_max!r} is not allowed: it must be true or false")
+    data = data_config_from(cfg.data) if cfg.get("data") is not None else None
+    validate_object(data, "data")
     train = structured(TrainConfig, cfg.get("train"), "train")
-    structured(LossConfig, cfg.get("loss"), "loss")
     render = structured(RenderConfig, cfg.get("render"), "render")
-    structured(PreprocessConfig, cfg.get("preprocess"), "preprocess")
-    structured(EvalConfig, cfg.get("eval"), "eval")
-    structured(OutputConfig, cfg.get("output"), "output")
-    _check_trainer(cfg.get("trainer"))
+    trainer = _check_trainer(cfg.get("trainer"))
     if render.max_depth <= render.min_depth:
         raise ConfigError(f"render.max_depth={render.max_depth!r} is not allowed: it must be "
                           f"greater than render.min_depth={render.min_depth!r}")
     _check_resume_from(train.resume_from)
+    return ValidConfig(
+        components=components, loss_terms=tuple(terms), drop_max=drop_max, data=data,
+        train=train, render=render,
+        preprocess=structured(PreprocessConfig, cfg.get("preprocess"), "preprocess"),
+        eval=structured(EvalConfig, cfg.get("eval"), "eval"),
+        output=structured(OutputConfig, cfg.get("output"), "output"),
+        trainer=trainer,
+    )
 
 
-def _check_trainer(node: Any) -> None:
+def _check_trainer(node: Any) -> dict[str, Any]:
+    """The ``trainer`` node's options as a dict, checked."""
     from omegaconf import DictConfig, OmegaConf
 
-    from tapkit.engine.tracker import TRAINER_KEYS
+    from tapkit.engine.fit import TRAINER_KEYS
     from tapkit.rules import PRECISIONS
 
     if node is None:
-        return
+        return {}
     plain = OmegaConf.to_container(node, resolve=True) if isinstance(node, DictConfig) else node
     if not isinstance(plain, dict):
         raise ConfigError(f"trainer={plain!r} is not allowed: it must be a mapping of "
@@ -266,6 +311,7 @@ def _check_trainer(node: Any) -> None:
                 -1 if key == "devices" else 1):
             raise ConfigError(f"trainer.{key}={value!r} is not allowed: it must be >= 1"
                               + (" (or -1: all)" if key == "devices" else ""))
+    return dict(plain)
 
 
 def _check_resume_from(resume_from: str | None) -> None:

@@ -7,14 +7,15 @@
 deformation:
   affine_layers: 8            # the accidental 8-layer affine MLP (7.13)
 loss:
-  flow_validity: or           # flow_valid OR in_range (7.2)
-  mask_loss: reference        # one-sided bilinear MSE on the binary mask (7.4)
   drop_max: true              # robust L1 drops the largest residual (7.16)
-  match_fraction: 0.25        # 192 flow + 64 match points of 256
+  flow:
+    value: 1.0
+    validity: or              # flow_valid OR in_range (7.2)
   mask:                       # weight 1 from step 20k of 100k, a step function
     value: 1.0
     start: 0.2
     end: 0.2
+    form: reference           # one-sided bilinear MSE on the binary mask (7.4)
   rigidity:                   # likewise (and without gradient, below)
     value: 1.0
     start: 0.2
@@ -23,10 +24,12 @@ loss:
     value: 0.3
     start: 0.0
     end: 0.0
+    match_fraction: 0.25      # 192 flow + 64 match points of 256
   flow_grad:                  # 0 -> 0.1 by 50k
     value: 0.1
     start: 0.0
     end: 0.5
+    validity: or              # as the flow term (7.2)
   photometric:                # 0 -> 10 by 50k
     value: 10.0
     start: 0.0
@@ -35,14 +38,16 @@ loss:
     value: 10.0
     start: 0.4
     end: 0.6
-  depth_range: 10.0
-  scene_flow: 20.0
-  sphere: 0.0
+  depth_range:
+    value: 10.0
+  scene_flow:
+    value: 20.0
+  sphere:
+    value: 0.0
   layers:                     # no tool layer prior
     value: 0.0
     start: 0.0
     end: 0.0
-  layered_correspondence: false  # every point from its whole ray
 tracker:
   mask_occlusion: "off"       # occlusion from depth order only
   layered_lift: false         # queries lifted from the whole ray
@@ -66,6 +71,7 @@ train:
   lr_decay: 0.5
   lr_decay_every: 0.2
 render:
+  layered_correspondence: false  # every point from its whole ray
   alpha_uses_interval: false  # alpha = 1 - exp(-sigma), no delta (7.15)
   renormalize: false          # composited points not renormalised (7.15)
   max_weight_inference: true  # use_max_loc

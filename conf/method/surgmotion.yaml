@@ -28,6 +28,7 @@ loss:
     value: 100.0
     start: 0.02
     end: 0.1
+    form: distance      # the signed-distance form (reference: one-sided MSE on the mask)
   rigidity:             # reference: weight 1 as a step at 20 % (and no gradient)
     value: 100.0
     start: 0.02
@@ -36,9 +37,11 @@ loss:
     value: 0.3
     start: 0.0
     end: 0.0
-  match_fraction: 0.25  # 64 of 256 points per pair are matches, as the reference
-  mask_loss: distance
-  flow_validity: and
+    match_fraction: 0.25  # 64 of 256 points per pair are matches, as the reference
+  flow:
+    validity: and
+  flow_grad:
+    validity: and
   # Tools and tissue in depth layers of their own (docs/methods.md "Tool and tissue layers"):
   # tools in front of the middle of the depth range, tissue behind it, and each training
   # point moving with its own layer, so the tool terms do not drag the tissue.
@@ -46,6 +49,7 @@ loss:
     value: 1.0
     start: 0.02
     end: 0.1
+render:
   layered_correspondence: true
 tracker:
   # Instruments are in front of the tissue: tissue predicted on a tool is hidden by it

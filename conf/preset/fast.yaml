@@ -33,7 +33,8 @@ train:
 render:
   samples_per_ray: 6         # 3 in each of the tool and tissue depth layers
 loss:
-  scene_flow_points: 32      # N / 4
+  scene_flow:
+    points: 32      # N / 4
 deformation:                 # realnvp sizes
   coupling_hidden: 128
   pe_proj_dim: 128

@@ -21,4 +21,5 @@ train:
 render:
   samples_per_ray: 32
 loss:
-  scene_flow_points: 64      # N / 4
+  scene_flow:
+    points: 64      # N / 4

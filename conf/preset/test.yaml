@@ -20,7 +20,8 @@ train:
 render:
   samples_per_ray: 8
 loss:
-  scene_flow_points: 8
+  scene_flow:
+    points: 8
 deformation:              # realnvp sizes
   coupling_hidden: 32
   coupling_layers: 2

@@ -1,4 +1,6 @@
-"""Config dataclasses of the built-in flow, matcher and mask components.
+"""Config dataclasses of the built-in flow, matcher, mask and rigidity-"none" components
+(the trackers' are in :mod:`tapkit.trackers.config`, the loss terms' in
+:mod:`tapkit.engine.config`).
 
 Light on purpose (no torch, no cv2): the plugin module imports these at start-up; the
 component classes live in their own modules and are imported when a run builds them.
@@ -6,10 +8,9 @@ component classes live in their own modules and are imported when a run builds t
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 from tapkit.components.base import ComponentConfig
-from tapkit.tools.config import ToolMotionConfig
 
 # Flow supervisors -------------------------------------------------------------------------
 
@@ -102,7 +103,7 @@ class NoMasksConfig(ComponentConfig):
     name: str = "none"
 
 
-# Rigidity prior / trackers "none" ---------------------------------------------------------
+# Rigidity prior "none" ---------------------------------------------------------
 
 
 @dataclass
@@ -110,88 +111,3 @@ class NoRigidityConfig(ComponentConfig):
     """No rigidity prior."""
 
     name: str = "none"
-
-
-@dataclass
-class FlowChainConfig(ComponentConfig):
-    """Chained optical flow with a forward-backward occlusion test (the paper's "RAFT" row
-    when flow=raft)."""
-
-    name: str = "flow_chain"
-    cycle_threshold: float = 3.0  # px: forward-backward error above this marks occlusion
-    relative_threshold: float = 0.05  # ... or above this fraction of the flow magnitudes
-    reacquire: bool = True  # keep chaining through short occlusions at the predicted position
-    batch_pairs: int = 8  # frame pairs per flow-supervisor call
-    backward: bool = True  # also track to frames before the query frame
-
-
-@dataclass
-class MFTConfig(ComponentConfig):
-    """MFT (Neoral et al., WACV 2024) over any flow component, with weight-free uncertainty and
-    occlusion from the forward-backward check (tapkit.trackers.mft)."""
-
-    name: str = "mft"
-    deltas: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16, 32])  # frame gaps of the
-    #   reference frames t - delta each frame's candidates start from; must include 1
-    from_query: bool = True  # also a candidate by direct flow from the query frame (MFT's
-    #   "delta = infinity"): costs 2 (T - 1) flows per distinct query frame
-    occlusion_threshold: float = 3.0  # px: a step whose forward-backward error is above this
-    relative_threshold: float = 0.05  # ... plus this fraction of |f| + |b| is occluded
-    step_variance: float = 1.0  # px^2: variance every flow step adds besides the squared
-    #   forward-backward error, so that of equally consistent chains the shortest wins
-    appearance_threshold: float | None = 0.5  # a step is also occluded where the zero-mean
-    #   normalised cross-correlation of grey patches at both ends is below this (null: off);
-    #   it catches flows that are wrong in both directions alike, which the cycle check passes
-    appearance_patch: int = 7  # side of the square patches compared, px (odd)
-    appearance_flat_std: float = 0.02  # patches with a grey std (in [0, 1]) under this carry no
-    #   evidence: a step between two flat patches passes the appearance check
-    max_disagreement: float | None = 6.0  # px: while the step from the previous frame is not
-    #   occluded, drop far candidates landing further than this from it (null: pure MFT)
-    uncertainty_threshold: float | None = None  # px: report a point occluded where the standard
-    #   deviation of its chosen chain exceeds this (null: never)
-    batch_pairs: int = 8  # ordered pairs per flow-supervisor call
-
-
-@dataclass
-class TTOConfig(ComponentConfig):
-    """Test-time optimisation (OmniMotion / SurgMotion). Its training, loss and rendering
-    options are the top-level ``train``, ``loss`` and ``render`` nodes (tapkit.engine.config)."""
-
-    name: str = "tto"
-    occlusion_threshold: float = 0.99  # occlusion score above this = occluded (reference 0.99)
-    query_batch: int = 256  # query points per inference batch
-    # Occlusion from the tool masks, added to the depth-order test (tapkit.engine.occlusion):
-    # "off" (the reference), "tissue" (tissue points landing on a tool are hidden by it) or
-    # "all" (also tool points landing off every tool). Needs a mask provider.
-    mask_occlusion: str = "off"
-    mask_occlusion_px: int = 2  # margin: tissue inside the mask eroded by it, tools outside dilated
-    # Lift each query from its own depth layer: tool queries (on a tool mask in their frame)
-    # from the ray's samples in front of loss.layer_split, tissue queries from those behind it
-    # (tapkit.engine.inference.track_points). For runs trained with the layer prior
-    # (loss.layers); needs a mask provider.
-    layered_lift: bool = False
-
-
-@dataclass
-class ToolChainConfig(ComponentConfig):
-    """Instruments carried by their estimated 2-D motion (tapkit.tools.motion), tissue by the
-    flow chain on tissue-only flow, occlusion from the tool masks' depth order (issue 13)."""
-
-    name: str = "tool_chain"
-    motion: ToolMotionConfig = field(default_factory=ToolMotionConfig)  # the tool-motion estimate
-    query_radius_px: int = 2  # a query this close to an instance's mask is on that instrument
-    tool_occlusion_px: int = 2  # a tool point off its instance's mask grown by this is hidden (-1: off)
-    tissue_occlusion_px: int = 1  # a tissue point on the tool mask shrunk by this is hidden
-    fill_dilate_px: int = 3  # tissue flow: flow within this of a tool is replaced ...
-    fill_sigma_px: float = 12.0  # ... by a Gaussian average of the tissue flow around it
-    cycle_threshold: float = 3.0  # tissue flow chain: as flow_chain.cycle_threshold
-    relative_threshold: float = 0.05  # as flow_chain.relative_threshold
-    reacquire: bool = True  # as flow_chain.reacquire
-    batch_pairs: int = 8  # frame pairs per flow-supervisor call
-
-    def flow_chain_config(self) -> FlowChainConfig:
-        """The flow-chain options the tissue queries run with."""
-        return FlowChainConfig(
-            cycle_threshold=self.cycle_threshold, relative_threshold=self.relative_threshold,
-            reacquire=self.reacquire, batch_pairs=self.batch_pairs,
-        )

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 from tapkit.builtin import config as c
+from tapkit.engine import config as e
 from tapkit.hookspecs import hookimpl
 from tapkit.models import config as m
+from tapkit.trackers import config as t
 
 
 @hookimpl
@@ -27,11 +29,33 @@ def tapkit_register_components(registry) -> None:
     add("rigidity", "kmeans_arap", m.KMeansARAPConfig, "tapkit.models.rigidity.KMeansARAP",
         "as-rigid-as-possible over K-means motion clusters (torch, batched)")
     add("rigidity", "none", c.NoRigidityConfig, None, "no rigidity prior")
-    add("tracker", "flow_chain", c.FlowChainConfig, "tapkit.trackers.flow_chain.FlowChainTracker",
+    add("tracker", "flow_chain", t.FlowChainConfig, "tapkit.trackers.flow_chain.FlowChainTracker",
         "chained optical flow with a forward-backward occlusion test")
-    add("tracker", "mft", c.MFTConfig, "tapkit.trackers.mft.MFTTracker",
+    add("tracker", "mft", t.MFTConfig, "tapkit.trackers.mft.MFTTracker",
         "MFT: best of flows from reference frames t - 1, 2, 4 ... by forward-backward error")
-    add("tracker", "tto", c.TTOConfig, "tapkit.engine.tracker.TTOTracker",
+    add("tracker", "tto", t.TTOConfig, "tapkit.trackers.tto.TTOTracker",
         "test-time optimisation of a quasi-3-D canonical volume (OmniMotion, SurgMotion)")
-    add("tracker", "tool_chain", c.ToolChainConfig, "tapkit.trackers.tool_chain.ToolChainTracker",
+    add("tracker", "tool_chain", t.ToolChainConfig, "tapkit.trackers.tool_chain.ToolChainTracker",
         "instruments by their estimated rigid motion from masks, tissue by chained flow")
+    # Loss terms, in the order the engine sums them (which fixes the float sum).
+    terms = "tapkit.engine.losses.terms"
+    add("loss", "flow", e.FlowTermConfig, f"{terms}.FlowTerm", "flow L1 in pixels")
+    add("loss", "flow_grad", e.FlowGradTermConfig, f"{terms}.FlowGradTerm",
+        "the reference's flow 'gradient' loss")
+    add("loss", "photometric", e.PhotometricTermConfig, f"{terms}.PhotometricTerm",
+        "rendered colour MSE + its gradient loss")
+    add("loss", "depth_range", e.DepthRangeTermConfig, f"{terms}.DepthRangeTerm",
+        "mapped samples inside the depth range")
+    add("loss", "distortion", e.DistortionTermConfig, f"{terms}.DistortionTerm",
+        "mip-NeRF 360 distortion of the compositing weights")
+    add("loss", "scene_flow", e.SceneFlowTermConfig, f"{terms}.SceneFlowTerm",
+        "scene-flow smoothness over frames i - 1, i, i + 1")
+    add("loss", "sphere", e.SphereTermConfig, f"{terms}.SphereTerm", "canonical sphere prior")
+    add("loss", "mask", e.MaskTermConfig, f"{terms}.MaskTerm",
+        "SurgMotion's tool-mask loss (tool points inside the tool masks)")
+    add("loss", "rigidity", e.RigidityTermConfig, f"{terms}.RigidityTerm",
+        "the rigidity component's cost on tool points (SurgMotion's ARAP)")
+    add("loss", "layers", e.LayersTermConfig, f"{terms}.LayersTerm",
+        "tools in front of the tissue (depth layers)")
+    add("loss", "long_term", e.LongTermTermConfig, f"{terms}.LongTermTerm",
+        "SurgMotion's long-term loss on long-range matches")

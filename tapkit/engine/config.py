@@ -1,13 +1,23 @@
-"""The ``train``, ``loss`` and ``render`` config nodes of test-time optimisation.
+"""The ``train`` and ``render`` config nodes of test-time optimisation, and the configs of
+the built-in loss terms (the ``loss.<term>`` nodes).
 
 Loss schedules are given as fractions of ``train.steps``, so that a preset with fewer steps
 reaches every term (the reference's absolute step numbers are these fractions of 100k:
 ``preset=paper`` reproduces them exactly).
+
+Fields that cannot change what is trained (logging, checkpointing, loading, inference-only
+options) are marked ``metadata=NOT_TRAINED``: the checkpoint fingerprint leaves them out
+(:func:`tapkit.engine.checkpoint.trained_fields`), so changing one resumes a run.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+
+from tapkit.components.base import ComponentConfig
+
+#: Field metadata of options that do not change what is trained (not fingerprinted).
+NOT_TRAINED = {"trained": False}
 
 
 @dataclass
@@ -34,45 +44,161 @@ class RenderConfig:
     stratified: bool = True  # jitter training samples within their bins (inference: fixed)
     alpha_uses_interval: bool = False  # alpha = 1 - exp(-sigma * delta) (reference: no delta)
     renormalize: bool = False  # divide composited points by the sum of weights (reference: no)
-    max_weight_inference: bool = True  # inference takes the max-weight sample (reference)
-    occlusion_epsilon: float | None = None  # depth margin of the occlusion test (null:
-    #                                        the reference's 1.1 * depth range / K)
+    # inference takes the max-weight sample (reference)
+    max_weight_inference: bool = field(default=True, metadata=NOT_TRAINED)
+    # depth margin of the occlusion test (null: the reference's 1.1 * depth range / K)
+    occlusion_epsilon: float | None = field(default=None, metadata=NOT_TRAINED)
     correspondence_samples: int | None = None  # training: map only each ray's M highest-
     #     weight samples to frame j (null: all K, the reference). Density and colour still
     #     see all K; the M carry the ray's whole weight. Fast-preset step, fp32, 2-core
     #     AVX2 host: K=16 2.17 s, K=16 M=4 1.21 s, K=8 0.91 s (docs/results.md).
+    layer_split: float | None = None  # depth between the tool and tissue layers (null: the
+    #                                   middle of [min_depth, max_depth])
+    layered_correspondence: bool = False  # training: each point moves with its own layer
+    #                                       (tool points: samples in front of layer_split;
+    #                                       tissue: behind)
+
+    def layer_split_depth(self) -> float:
+        """The depth between the tool and tissue layers (``layer_split``, else the middle)."""
+        if self.layer_split is not None:
+            return float(self.layer_split)
+        return (self.min_depth + self.max_depth) / 2
+
+
+# -- loss terms --------------------------------------------------------------------------
+# Each term of test-time optimisation is a registered ``loss`` component
+# (tapkit.components.loss): its config below is the ``loss.<name>`` node, found through the
+# registry like any component, so a plugin adds a term by registering its own config and class.
 
 
 @dataclass
-class LossConfig:
-    """Every loss term's weight and schedule, and the switches that reproduce the reference."""
+class TermConfig(ComponentConfig):
+    """A loss term with a constant weight (``value`` from the first step on)."""
 
-    flow: float = 1.0  # flow L1 (pixels), constant
-    flow_grad: Ramp = field(default_factory=lambda: Ramp(0.1, 0.0, 0.5))  # flow "gradient"
-    photometric: Ramp = field(default_factory=lambda: Ramp(10.0, 0.0, 0.5))  # rgb + rgb grad
-    depth_range: float = 10.0  # keep mapped samples inside [min_depth, max_depth]
-    distortion: Ramp = field(default_factory=lambda: Ramp(10.0, 0.4, 0.6))  # mip-NeRF 360
-    scene_flow: float = 20.0  # scene-flow smoothness (reference sets 20)
-    scene_flow_points: int = 64  # points per pair the smoothness term uses (N/4)
-    sphere: float = 0.0  # canonical-sphere prior (reference: computed, weight 0)
-    mask: Ramp = field(default_factory=lambda: Ramp(0.0, 0.2, 0.2))  # tool-mask loss
-    rigidity: Ramp = field(default_factory=lambda: Ramp(0.0, 0.2, 0.2))  # rigidity prior
-    long_term: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0.0))  # long-range matches
-    layers: Ramp = field(default_factory=lambda: Ramp(0.0, 0.0, 0.0))  # tools in front (masks)
-    layer_split: float | None = None  # depth between tool and tissue layers (null: the middle)
-    layer_margin: float = 0.1  # half the depth gap kept between the layers
-    layered_correspondence: bool = False  # each point moves with its own layer (tool points:
-    #                                       samples in front of layer_split; tissue: behind)
+    value: float = 0.0  # the term's weight; 0 = the term is never computed
+
+    def ramp(self) -> Ramp | None:
+        """The weight schedule, or None for a constant weight."""
+        return None
+
+
+@dataclass
+class RampedTermConfig(TermConfig):
+    """A loss term whose weight follows a :class:`Ramp` (fractions of ``train.steps``)."""
+
+    start: float = 0.0  # fraction of train.steps where it starts (weight 0 before)
+    end: float = 0.0  # fraction of train.steps where it reaches value
+
+    def ramp(self) -> Ramp | None:
+        return Ramp(self.value, self.start, self.end)
+
+
+@dataclass
+class FlowTermConfig(TermConfig):
+    """Flow L1 in pixels between the prediction and the flow supervisor's target."""
+
+    name: str = "flow"
+    value: float = 1.0
+    validity: str = "and"  # "and": loader validity AND in range; "or": the reference bug (7.2)
+
+
+@dataclass
+class FlowGradTermConfig(RampedTermConfig):
+    """The reference's flow "gradient" loss (differences of consecutive listed points)."""
+
+    name: str = "flow_grad"
+    value: float = 0.1
+    end: float = 0.5
+    validity: str = "and"  # as loss.flow.validity
+
+
+@dataclass
+class PhotometricTermConfig(RampedTermConfig):
+    """Rendered colour MSE plus its "gradient" loss."""
+
+    name: str = "photometric"
+    value: float = 10.0
+    end: float = 0.5
+
+
+@dataclass
+class DepthRangeTermConfig(TermConfig):
+    """Keeps mapped samples inside [render.min_depth, render.max_depth]."""
+
+    name: str = "depth_range"
+    value: float = 10.0
+
+
+@dataclass
+class DistortionTermConfig(RampedTermConfig):
+    """mip-NeRF 360's distortion loss on the compositing weights."""
+
+    name: str = "distortion"
+    value: float = 10.0
+    start: float = 0.4
+    end: float = 0.6
+
+
+@dataclass
+class SceneFlowTermConfig(TermConfig):
+    """Scene-flow smoothness of the samples between frames i - 1, i, i + 1."""
+
+    name: str = "scene_flow"
+    value: float = 20.0  # the reference sets 20
+    points: int = 64  # points per pair the term uses (N / 4)
+
+
+@dataclass
+class SphereTermConfig(TermConfig):
+    """Canonical-sphere prior (the reference computes it with weight 0)."""
+
+    name: str = "sphere"
+    value: float = 0.0
+
+
+@dataclass
+class MaskTermConfig(RampedTermConfig):
+    """SurgMotion's tool-mask loss: tool points land inside frame j's tool masks."""
+
+    name: str = "mask"
+    value: float = 0.0
+    start: float = 0.2
+    end: float = 0.2
+    form: str = "distance"  # "distance": signed-distance field; "reference": the reference's
+    #                         one-sided bilinear MSE on the binary mask (7.4)
+    tissue_weight: float = 0.0  # distance form: weight of keeping tissue points off the tools
+    #                             (0 = one-sided: tissue a tool occludes in frame j
+    #                             legitimately projects onto it)
+    margin: float = 0.0  # distance form: how far inside the tool (normalised units) a tool
+    #                      point must land
+
+
+@dataclass
+class RigidityTermConfig(RampedTermConfig):
+    """The rigidity prior's cost (the ``rigidity`` component, e.g. K-means ARAP)."""
+
+    name: str = "rigidity"
+    value: float = 0.0
+    start: float = 0.2
+    end: float = 0.2
+
+
+@dataclass
+class LayersTermConfig(RampedTermConfig):
+    """tapkit's tool layer prior: tools in front of render.layer_split, tissue behind it."""
+
+    name: str = "layers"
+    value: float = 0.0
+    margin: float = 0.1  # half the depth gap kept between the layers
+
+
+@dataclass
+class LongTermTermConfig(RampedTermConfig):
+    """SurgMotion's long-term loss on long-range matches (pixels, like the flow loss)."""
+
+    name: str = "long_term"
+    value: float = 0.0
     match_fraction: float = 0.25  # share of each pair's points taken from matches (SM: 64/256)
-    flow_validity: str = "and"  # "and": loader validity AND in range; "or": the reference bug
-    mask_loss: str = "distance"  # "distance": signed-distance field; "reference": the
-    #                               reference's one-sided bilinear MSE on the binary mask
-    mask_tissue_weight: float = 0.0  # distance loss: weight of keeping tissue points off the
-    #                                  tools (0 = one-sided: tissue a tool occludes in frame j
-    #                                  legitimately projects onto it)
-    mask_margin: float = 0.0  # distance loss: how far inside the tool (normalised units) a
-    #                           tool point must land
-    drop_max: bool = True  # robust L1 drops the largest residual (reference quantile=1)
 
 
 @dataclass
@@ -105,21 +231,34 @@ class TrainConfig:
     #                                that start on a tool pixel (when it has any; reference 0)
     match_decay: bool = False  # match points get the pair's interval decay (reference: yes,
     #                            which mutes the long-term loss where it matters, REFERENCE 7.7)
-    preload_max_mb: int = 3072  # preload flows (torch, in RAM) when they fit; else load lazily
-    lazy_cache_pairs: int = 256  # frame pairs kept in memory when loading lazily
+    # preload flows (torch, in RAM) when they fit; else load lazily
+    preload_max_mb: int = field(default=3072, metadata=NOT_TRAINED)
+    # frame pairs kept in memory when loading lazily
+    lazy_cache_pairs: int = field(default=256, metadata=NOT_TRAINED)
     grad_clip: float = 0.0  # global-norm gradient clipping (0 = off)
     precision: str = "auto"  # "auto" (bf16-mixed where the hardware runs bf16 natively, else
     #                          32-true: tapkit.engine.precision), "32-true", "bf16-mixed", ...
     tf32: bool = True  # allow TF32 matmuls on CUDA (the reference's torch 1.10 did)
-    host_allocator: str = "tuned"  # "tuned": glibc keeps large CPU buffers in the heap (no
-    #                                page faults every step: the paper step 24-32 -> 15-17 s
-    #                                on 2 cores); "system": malloc as it is
-    #                                (tapkit.engine.allocator)
+    # "tuned": glibc keeps large CPU buffers in the heap (no page faults every step: the
+    # paper step 24-32 -> 15-17 s on 2 cores); "system": malloc as it is
+    # (tapkit.engine.allocator)
+    host_allocator: str = field(default="tuned", metadata=NOT_TRAINED)
     nan_policy: str = "skip"  # "skip" the step and log it, or "stop" with a clear error
-    checkpoint_every: int = 1000  # steps between checkpoints (resume source)
-    resume: bool = True  # continue from <run dir>/checkpoints/last.ckpt when it exists
-    resume_from: str | None = None  # or from this checkpoint file / run dir (weights-only load)
-    log_every: int = 50  # steps between logged scalars
-    seed: int = 1234  # the run's seed
-    num_workers: int = 0  # DataLoader workers (the sampler is cheap: 0 keeps it in-process;
-    #                       batches are a pure function of (seed, rank, batch index) either way)
+    # steps between checkpoints (resume source)
+    checkpoint_every: int = field(default=1000, metadata=NOT_TRAINED)
+    # continue from <run dir>/checkpoints/last.ckpt when it exists
+    resume: bool = field(default=True, metadata=NOT_TRAINED)
+    # or from this checkpoint file / run dir (weights-only load)
+    resume_from: str | None = field(default=None, metadata=NOT_TRAINED)
+    log_every: int = field(default=50, metadata=NOT_TRAINED)  # steps between logged scalars
+    seed: int = 1234  # the seed of the batch draws (presets: the run's `seed`)
+    # DataLoader workers (the sampler is cheap: 0 keeps it in-process; batches are a pure
+    # function of (seed, rank, batch index) either way)
+    num_workers: int = field(default=0, metadata=NOT_TRAINED)
+
+
+@dataclass
+class LossOptions:
+    """What the ``loss`` node holds besides one node per registered term (``loss.<term>``)."""
+
+    drop_max: bool = True  # robust L1 drops the largest residual (reference quantile=1, 7.16)

@@ -1,16 +1,16 @@
-"""The Lightning module of test-time optimisation: every loss of REFERENCE.md section 3.2,
-weighted and scheduled from the ``loss`` config, and the reference's optimiser.
+"""The Lightning module of test-time optimisation: the sum of the run's loss terms (every loss
+of REFERENCE.md section 3.2 is one, :mod:`tapkit.engine.losses.terms`) and the reference's
+optimiser.
 
-The module receives built components (the deformation model and the rigidity prior are
-built by :class:`~tapkit.engine.tracker.TTOTracker` through ``context.build``); it never
-instantiates one itself.
+The module receives built components (the deformation model, the rigidity prior and the loss
+terms, built by the run: :mod:`tapkit.pipeline`); it never instantiates one itself.
 
-Per step, with w(.) the term's schedule at the current step (:func:`weight_at`, fractions of
-``train.steps``):
+Per step, with w_t(.) term t's weight at the current step (its ``value``, or its ramp:
+:func:`~tapkit.engine.schedule.weight_at`, fractions of ``train.steps``):
 
-    L = flow * L_flow + w(flow_grad) L_fgrad + w(photometric) (L_rgb + L_rgbgrad)
-      + depth_range * L_depth + w(distortion) L_dist + scene_flow * L_sf + sphere * L_sphere
-      + w(mask) L_mask + w(rigidity) L_rigid + w(long_term) L_lt
+    L = sum over the run's terms t, in registration order, of w_t(step) * L_t
+      (the built-ins: flow, flow_grad, photometric, depth_range, distortion, scene_flow,
+       sphere, mask, rigidity, layers, long_term)
 
 A term whose weight is 0 at this step is not computed at all (the reference computed its
 K-means ARAP from step 1 with weight 0). Logging goes through ``self.log`` every
@@ -32,12 +32,11 @@ import lightning as L
 import torch
 
 from tapkit.components.deformation import DeformationModel
+from tapkit.components.loss import LossTerm, TermInputs
 from tapkit.components.rigidity import RigidityPrior
-from tapkit.engine import losses as Lo
 from tapkit.engine.batch import PairBatch, PairOutputs
-from tapkit.engine.config import LossConfig, RenderConfig, TrainConfig
+from tapkit.engine.config import RenderConfig, TrainConfig
 from tapkit.engine.forward import forward_pairs
-from tapkit.engine.render import gather_samples, lift
 from tapkit.engine.sampling import batch_generator, batch_seed
 from tapkit.engine.schedule import lr_decay_period
 from tapkit.errors import TapkitError
@@ -58,9 +57,11 @@ class TTOModule(L.LightningModule):
     Args:
         model: the deformation model (``context.build("deformation", num_frames=T)``).
         rigidity: the rigidity prior, or None (``rigidity=none``).
+        terms: the loss terms (``loss`` components, :mod:`tapkit.components.loss`); those
+            whose weight is 0 throughout are dropped.
         train: the ``train`` config.
-        loss: the ``loss`` config.
         render: the ``render`` config.
+        drop_max: ``loss.drop_max``, passed to every term.
         fingerprint: a string identifying the run's configuration; stored in checkpoints so
             a resume can refuse one made with a different configuration.
     """
@@ -69,103 +70,41 @@ class TTOModule(L.LightningModule):
         self,
         model: DeformationModel,
         rigidity: RigidityPrior | None,
+        terms: list[LossTerm],
         train: TrainConfig,
-        loss: LossConfig,
         render: RenderConfig,
+        drop_max: bool = True,
         fingerprint: str = "",
     ) -> None:
         super().__init__()
         self.model = model
         self.rigidity = rigidity
+        #: The run's loss terms (registered ``loss`` components), summed in this order.
+        self.terms = [term for term in terms if term.enabled()]
         self.train_config = train
-        self.loss_config = loss
         self.render_config = render
+        self.drop_max = bool(drop_max)
         self.fingerprint = fingerprint
         if train.nan_policy not in ("skip", "stop"):
             raise ValueError(f"train.nan_policy must be 'skip' or 'stop', got {train.nan_policy!r}")
-        if loss.mask_loss not in ("distance", "reference"):
-            raise ValueError(f"loss.mask_loss must be 'distance' or 'reference', got "
-                             f"{loss.mask_loss!r}")
         self.nan_skipped = 0
 
     # Losses -------------------------------------------------------------------------------
 
     def weights(self, step: int) -> dict[str, float]:
         """Every term's weight at ``step`` (Python floats: schedules never touch the device)."""
-        c, total = self.loss_config, self.train_config.steps
-        return {
-            "flow": float(c.flow),
-            "flow_grad": Lo.weight_at(c.flow_grad, step, total),
-            "photometric": Lo.weight_at(c.photometric, step, total),
-            "depth_range": float(c.depth_range),
-            "distortion": Lo.weight_at(c.distortion, step, total),
-            "scene_flow": float(c.scene_flow),
-            "sphere": float(c.sphere),
-            "mask": Lo.weight_at(c.mask, step, total),
-            "rigidity": Lo.weight_at(c.rigidity, step, total) if self.rigidity is not None
-            else 0.0,
-            "long_term": Lo.weight_at(c.long_term, step, total),
-            "layers": Lo.weight_at(c.layers, step, total),
-        }
+        total = self.train_config.steps
+        return {term.name: term.weight(step, total) for term in self.terms}
 
     def losses(
         self, batch: PairBatch, out: PairOutputs, weights: dict[str, float]
     ) -> dict[str, torch.Tensor]:
-        """The unweighted terms whose weight is non-zero (scalars)."""
-        c = self.loss_config
-        drop = c.drop_max
-        terms: dict[str, torch.Tensor] = {}
-        flow_sel = Lo.flow_mask(batch, out, c.flow_validity)
-        if weights["flow"]:
-            terms["flow"] = Lo.flow_loss(out.xy_j, batch.xy_j, batch.weight, flow_sel, drop)
-        if weights["flow_grad"]:
-            terms["flow_grad"] = Lo.gradient_loss(out.xy_j, batch.xy_j, batch.weight, flow_sel,
-                                                  drop)
-        if weights["photometric"]:
-            terms["photometric"] = Lo.photometric(out.rgb, batch.rgb_i, Lo.query_in_frame(batch),
-                                                  drop)
-        if weights["depth_range"]:
-            terms["depth_range"] = Lo.depth_range_loss(
-                out.samples_j[..., 2], self.render_config.min_depth, self.render_config.max_depth
-            )
-        if weights["distortion"]:
-            terms["distortion"] = Lo.distortion_loss(out.depths, out.weights)
-        if weights["scene_flow"]:
-            m = min(c.scene_flow_points, batch.xy_i.shape[1])
-            depths, canonical = out.depths[:, :m], out.canonical[:, :m]
-            if out.corr_index is not None:  # only the samples that carry the correspondence
-                index = out.corr_index[:, :m]
-                depths = depths.gather(2, index)
-                canonical = gather_samples(canonical, index)
-            samples_i = lift(batch.xy_i[:, :m], depths, batch.height, batch.width)
-            terms["scene_flow"] = Lo.scene_flow_smoothness(
-                self.model, canonical, samples_i, batch.frames_i, self.model.num_frames, drop,
-            )
-        if weights["sphere"]:
-            terms["sphere"] = Lo.sphere_loss(out.canonical)
-        if weights["mask"] and batch.tool_field_j is not None:
-            if c.mask_loss == "reference":
-                terms["mask"] = Lo.mask_loss_reference(
-                    out.xy_j, batch.tool_i, batch.tool_field_j, out.in_range
-                )
-            else:
-                terms["mask"] = Lo.mask_loss_distance(
-                    out.xy_j, batch.tool_i, batch.tool_field_j, out.in_range,
-                    tissue_weight=c.mask_tissue_weight, margin=c.mask_margin,
-                )
-        if weights["rigidity"] and self.rigidity is not None:
-            terms["rigidity"] = self.rigidity(out.x_i, out.x_j, batch.tool_i > 0.5)
-        if weights["layers"] and batch.tool_field_j is not None:
-            r = self.render_config
-            split = c.layer_split if c.layer_split is not None else (r.min_depth + r.max_depth) / 2
-            terms["layers"] = Lo.layer_loss(
-                out.x_i[..., 2], out.x_j[..., 2], batch.tool_i, out.in_range, split, c.layer_margin
-            )
-        if weights["long_term"] and bool(c.match_fraction):
-            terms["long_term"] = Lo.long_term_loss(
-                out.xy_j, batch.xy_j, batch.weight, Lo.match_mask(batch, out), drop
-            )
-        return terms
+        """The unweighted terms whose weight is non-zero and that apply (scalars), in the
+        order of :attr:`terms`."""
+        inputs = TermInputs(batch=batch, outputs=out, model=self.model, rigidity=self.rigidity,
+                            render=self.render_config, drop_max=self.drop_max)
+        return {term.name: term(inputs) for term in self.terms
+                if weights[term.name] and term.applies(inputs)}
 
     # Lightning hooks ----------------------------------------------------------------------
 
@@ -197,22 +136,21 @@ class TTOModule(L.LightningModule):
             self.log("loss/total", total.detach(), prog_bar=True, batch_size=size)
             for name, value in terms.items():
                 self.log(f"loss/{name}", value.detach(), batch_size=size)
-            for name in ("mask", "rigidity", "long_term", "layers", "distortion", "photometric"):
-                self.log(f"weight/{name}", weights[name], batch_size=size)
+            for term in self.terms:
+                if term.ramped:
+                    self.log(f"weight/{term.name}", weights[term.name], batch_size=size)
             sampler = getattr(getattr(self._trainer, "datamodule", None), "sampler", None)
             if sampler is not None:
                 self.log("train/max_interval", float(sampler.interval(index)), batch_size=size)
         return total
 
     def _layers(self, pairs: PairBatch) -> tuple[torch.Tensor | None, float | None]:
-        """(layer int [B, N], split) for ``loss.layered_correspondence``, else (None, None).
+        """(layer int [B, N], split) for ``render.layered_correspondence``, else (None, None).
         Points on a tool in frame i are tool points (1), the others tissue (-1)."""
-        c = self.loss_config
-        if not c.layered_correspondence or pairs.tool_field_j is None:  # no masks
-            return None, None
         r = self.render_config
-        split = c.layer_split if c.layer_split is not None else (r.min_depth + r.max_depth) / 2
-        return torch.where(pairs.tool_i > 0.5, 1, -1), float(split)
+        if not r.layered_correspondence or pairs.tool_field_j is None:  # no masks
+            return None, None
+        return torch.where(pairs.tool_i > 0.5, 1, -1), r.layer_split_depth()
 
     def _non_finite(self, step: int, terms: dict[str, torch.Tensor]) -> None:
         bad = [name for name, value in terms.items() if not bool(torch.isfinite(value))]

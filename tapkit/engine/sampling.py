@@ -22,7 +22,7 @@ crashes removed:
    ``weight`` = the pair's interval decay ``cos((|i-j|-1)/M_int * pi/2)`` (matches: 1, unless
    ``match_decay``);
 6. ``tool_i`` from the masks, ``tool_field_j`` the mask-loss target of frame j, precomputed once
-   per frame (the binary mask for ``loss.mask_loss=reference``, else the distance field).
+   per frame (the binary mask for ``loss.mask.form=reference``, else the distance field).
 
 A batch is a pure function of ``(seed, rank, index)``: the generator of batch ``index`` is
 seeded from those three numbers. The sampler therefore has no hidden state, a resumed run
@@ -43,8 +43,9 @@ from typing import Any
 import numpy as np
 import torch
 
+from tapkit.components.loss import Sampling
 from tapkit.engine.batch import PairBatch
-from tapkit.engine.config import LossConfig, TrainConfig
+from tapkit.engine.config import TrainConfig
 from tapkit.engine.schedule import max_interval, pair_probabilities, pair_weight
 
 log = logging.getLogger(__name__)
@@ -227,7 +228,8 @@ class PairSampler:
             ``pair_stats()``, ``count_map(i)``, ``match_pairs()``, ``matches(i, j)``.
         frames: uint8 [T, H, W, 3], the clip's RGB frames (working resolution).
         train: the ``train`` config (B, N, curriculum, sampling options, seed).
-        loss: the ``loss`` config (``match_fraction``, ``mask_loss``).
+        sampling: what the run's loss terms need drawn (the match share, the tool field:
+            :func:`~tapkit.components.loss.combined_sampling`).
         rank: the process rank (DDP): each rank draws its own stream.
         preload: force (True) or forbid (False) preloading the flows; ``None`` decides from
             ``train.preload_max_mb``.
@@ -242,13 +244,13 @@ class PairSampler:
         supervision: Any,
         frames: np.ndarray,
         train: TrainConfig,
-        loss: LossConfig,
+        sampling: Sampling,
         *,
         rank: int = 0,
         preload: bool | None = None,
     ) -> None:
         self.train = train
-        self.loss = loss
+        self.sampling = sampling
         self.rank = int(rank)
         self.num_frames = int(supervision.num_frames)
         self.height, self.width = int(supervision.height), int(supervision.width)
@@ -296,7 +298,7 @@ class PairSampler:
         if masks is not None:
             masks = np.asarray(masks, dtype=bool)
             self.tool = torch.from_numpy(masks.reshape(self.num_frames, hw).astype(np.float32))
-            self.tool_field = self._mask_fields(masks, loss.mask_loss)
+            self.tool_field = self._mask_fields(masks, sampling.tool_field)
         else:
             self.tool = torch.zeros((self.num_frames, hw))
             self.tool_field = None
@@ -306,19 +308,19 @@ class PairSampler:
         # Pairs with matches and flow, for train.match_pair_share.
         has = (self.matches.count > 0) & self.available
         self.match_pairs = torch.nonzero(has)  # long [P_m, 2]
-        # Match points are supervised by the long-term term only (never by flow), so a run
-        # whose long-term weight is 0 draws none: an OmniMotion run or an ablation row without
-        # the term keeps every point for flow instead of wasting a quarter of them.
-        uses_matches = self.matches.total > 0 and float(loss.long_term.value) > 0
+        # Match points are supervised by the terms that ask for them (never by flow), so a run
+        # without such a term draws none: an OmniMotion run or an ablation row without the
+        # long-term loss keeps every point for flow instead of wasting a quarter of them.
+        uses_matches = self.matches.total > 0 and sampling.match_fraction > 0
         self.num_match_points = (
-            int(round(train.points_per_pair * loss.match_fraction)) if uses_matches else 0
+            int(round(train.points_per_pair * sampling.match_fraction)) if uses_matches else 0
         )
         self._prob_cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
     @staticmethod
     def _mask_fields(masks: np.ndarray, kind: str) -> torch.Tensor:
         """float32 [T, H, W]: the mask-loss target of each frame, computed once."""
-        if kind == "reference":
+        if kind == "binary":
             return torch.from_numpy(masks.astype(np.float32))
         from tapkit.engine.losses import tool_distance_field
 

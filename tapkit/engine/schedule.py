@@ -1,9 +1,9 @@
 """Schedules of test-time optimisation that depend on the step: the pair-interval curriculum,
-the pair probabilities and weights it implies, and the learning-rate decay period.
+the pair probabilities and weights it implies, the learning-rate decay period and the
+loss-weight ramps (:func:`weight_at`).
 
 These are the reference's rules (REFERENCE.md section 4, "Pair and point sampling" steps 2
 and 3.3), written as pure functions so the sampler, the tests and the docs share one copy.
-Loss-weight ramps are :func:`tapkit.engine.losses.weight_at`.
 """
 
 from __future__ import annotations
@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 
 import torch
+
+from tapkit.engine.config import Ramp
 
 
 def max_interval(step: int, start_interval: int, interval_growth: float, num_frames: int) -> int:
@@ -88,3 +90,33 @@ def lr_decay_period(total_steps: int, decay_every: float) -> int:
     """Steps between StepLR decays: ``decay_every`` (a fraction of the run) x ``total_steps``,
     at least 1 (reference: 0.2 x 100k = 20k)."""
     return max(1, int(round(total_steps * decay_every)))
+
+
+def weight_at(ramp: Ramp, step: int, total_steps: int) -> float:
+    """A loss weight at ``step``, as the reference's ``weight_scheduler``.
+
+    0 while ``step <= start * total_steps``; then linear, reaching ``value`` at
+    ``end * total_steps`` (at once when ``end <= start``), and constant after.
+
+    Args:
+        ramp: the schedule, in fractions of ``total_steps``.
+        step: the current step.
+        total_steps: ``train.steps``.
+
+    Returns:
+        The weight, a Python float (no tensor: schedules never touch the device).
+
+    Example:
+        >>> weight_at(Ramp(10.0, 0.0, 0.5), 25_000, 100_000)
+        5.0
+    """
+    # Rounded so that 0.2 * 100_000 is 20000 exactly, as the reference's integer steps.
+    start = round(ramp.start * total_steps, 6)
+    end = round(ramp.end * total_steps, 6)
+    if step <= start:
+        return 0.0
+    if end <= start:
+        return float(ramp.value)
+    weight = ramp.value * (step - start) / (end - start)
+    low, high = min(0.0, ramp.value), max(0.0, ramp.value)
+    return float(min(max(weight, low), high))

@@ -210,7 +210,7 @@ class RigidityContract(_Contract):
 
 
 class TrackerContract(_Contract):
-    """Contract of kind ``tracker``: ``track(context, queries) -> Tracks`` (tapkit/types.py).
+    """Contract of kind ``tracker``: ``track(inputs, queries) -> Tracks`` (tapkit/types.py).
 
     On a short clip of a texture sliding :attr:`shift` px per frame: the tracks are float32
     ``[N, T, 2]`` with bool ``occluded`` and float32 ``occlusion_score`` ``[N, T]``; at its
@@ -218,17 +218,19 @@ class TrackerContract(_Contract):
     included, are tracked; positions may leave the frame, and where a point is out of view it
     is marked occluded.
 
-    ``make_component`` returns the tracker. It runs in the :class:`~tapkit.run.RunContext` of
-    :meth:`make_context`: the clip, the built-in components whose config nodes
-    :attr:`components` names (plus the plugin modules in :attr:`plugins`), on the CPU.
-    Override :meth:`make_context` for a tracker that needs a fuller configuration.
+    ``make_component`` returns the tracker. It gets the
+    :class:`~tapkit.components.tracker.TrackInputs` of :meth:`make_inputs`: the clip and what
+    the tracker asks for (its ``uses`` and ``needs_supervision``), built as a run builds them
+    from the config nodes :attr:`components` names (plus the plugin modules in
+    :attr:`plugins`), on the CPU. Override :meth:`make_inputs` for a tracker that needs a
+    fuller configuration.
     """
 
     num_frames = 6
     height = 48
     width = 64
     shift = (3.0, 0.0)  # px per frame, (dx, dy)
-    #: Config nodes of the components the tracker may build with ``context.build(kind)``.
+    #: Config nodes of the components the tracker may use (the run's ``<kind>`` nodes).
     components: dict[str, dict[str, Any]] = {
         "flow": {"name": "dis"},
         "matcher": {"name": "none"},
@@ -243,21 +245,26 @@ class TrackerContract(_Contract):
         frames, _ = translating_clip(self.num_frames, self.height, self.width, self.shift)
         return Clip(name="contract", frames=frames)
 
-    def make_context(self, clip: Clip, folder: Path) -> Any:
-        """The run the tracker sees; ``folder`` is a fresh temporary folder."""
+    def make_inputs(self, tracker: Any, clip: Clip, folder: Path) -> Any:
+        """What the run hands ``tracker``; ``folder`` is a fresh temporary folder."""
         from omegaconf import OmegaConf
 
+        from tapkit.pipeline import RunSettings, prepare_inputs
+        from tapkit.pipeline.components import ComponentBuilder, StageTimer
         from tapkit.plugins import create_host
-        from tapkit.run import RunContext
 
-        cfg = OmegaConf.create({**self.components, "progress": False})
+        cfg = OmegaConf.create({**self.components, "progress": False, "seed": 0,
+                                "device": "cpu", "cache_dir": str(folder / "cache")})
         registry = create_host(autoload=False, extra=self.plugins).registry
-        return RunContext(cfg=cfg, clip=clip, registry=registry, run_dir=folder / "run",
-                          cache_dir=folder / "cache", device="cpu")
+        settings = RunSettings.from_config(cfg, registry, run_dir=folder / "run")
+        builder = ComponentBuilder(registry, settings.components, settings.loss_terms,
+                                   device="cpu", clip_has_masks=clip.masks is not None)
+        return prepare_inputs(tracker, clip, settings, builder, StageTimer())
 
     def _track(self, folder: Path, queries: Queries) -> Tracks:
         clip = self.make_clip()
-        tracks = self.make_component().track(self.make_context(clip, folder), queries)
+        tracker = self.make_component()
+        tracks = tracker.track(self.make_inputs(tracker, clip, folder), queries)
         assert isinstance(tracks, Tracks)
         return tracks
 

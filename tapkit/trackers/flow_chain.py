@@ -16,9 +16,9 @@ import logging
 import numpy as np
 import torch
 
-from tapkit.builtin.config import FlowChainConfig
 from tapkit.components.flow import FlowSupervisor
-from tapkit.components.tracker import Tracker
+from tapkit.components.tracker import Tracker, TrackInputs
+from tapkit.trackers.config import FlowChainConfig
 from tapkit.types import Queries, Tracks
 
 log = logging.getLogger(__name__)
@@ -115,15 +115,19 @@ def chain(
 
 
 class FlowChainTracker(Tracker):
-    """Tracker ``flow_chain``: chained adjacent-frame flow, forward-backward occlusion."""
+    """Tracker ``flow_chain``: chained adjacent-frame flow, forward-backward occlusion.
 
-    def __init__(self, config: FlowChainConfig) -> None:
-        super().__init__(config)
+    Args:
+        config: :class:`~tapkit.trackers.config.FlowChainConfig`.
+    """
 
-    def track(self, context, queries: Queries) -> Tracks:
-        clip = context.clip
-        flow = context.build("flow")
-        with context.timer.stage("flow"):
+    uses = ("flow",)
+    config: FlowChainConfig
+
+    def track(self, inputs: TrackInputs, queries: Queries) -> Tracks:
+        clip = inputs.clip
+        flow = inputs.components["flow"]
+        with inputs.stage("flow"):
             forward, backward = adjacent_flows(flow, clip.frames, self.config.batch_pairs)
         return self.track_with_flows(queries, forward, backward, (clip.width, clip.height))
 

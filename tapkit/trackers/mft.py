@@ -46,9 +46,9 @@ from collections.abc import Callable
 import cv2
 import numpy as np
 
-from tapkit.builtin.config import MFTConfig
-from tapkit.components.tracker import Tracker
+from tapkit.components.tracker import Tracker, TrackInputs
 from tapkit.errors import ConfigError
+from tapkit.trackers.config import MFTConfig
 from tapkit.trackers.flow_chain import sample_flow
 from tapkit.types import Queries, Tracks
 
@@ -226,11 +226,13 @@ class MFTTracker(Tracker):
     """Tracker ``mft``: per frame, the least uncertain of the chains from t - 1, 2, 4, ...
 
     Args:
-        config: :class:`~tapkit.builtin.config.MFTConfig`.
+        config: :class:`~tapkit.trackers.config.MFTConfig`.
 
     Raises:
         ConfigError: ``deltas`` empty, not positive or without 1; a threshold not positive.
     """
+
+    uses = ("flow",)
 
     def __init__(self, config: MFTConfig) -> None:
         super().__init__(config)
@@ -270,16 +272,16 @@ class MFTTracker(Tracker):
     def describe(self) -> dict:
         return dataclasses.asdict(self.config)
 
-    def track(self, context, queries: Queries) -> Tracks:
+    def track(self, inputs: TrackInputs, queries: Queries) -> Tracks:
         from tapkit.preprocess import PreprocessConfig, preprocess
         from tapkit.preprocess.cache import FlowCache
         from tapkit.preprocess.stage import direct_flows
 
-        clip = context.clip
+        clip = inputs.clip
         frames = np.asarray(clip.frames)
         num_frames, height, width = frames.shape[:3]
-        flow = context.build("flow")
-        progress = bool(context.cfg.get("progress", True))
+        flow = inputs.components["flow"]
+        progress = inputs.progress
         # The schedule's pairs are the deltas' (no chaining, no matcher, no masks); every other
         # preprocessing field keeps its default, so the cache key depends on nothing else.
         config = PreprocessConfig(
@@ -289,8 +291,9 @@ class MFTTracker(Tracker):
             chain=False,
             batch_pairs=int(self.config.batch_pairs),
         )
-        with context.timer.stage("preprocess"):
-            supervision = preprocess(clip, flow, None, None, config, context.cache_dir, progress)
+        with inputs.stage("preprocess"):
+            supervision = preprocess(clip, flow, None, None, config,
+                                     inputs.settings.preprocess_cache, progress)
             query_store = FlowCache(supervision.cache_dir / "query", height, width)
             extra = [
                 pair

@@ -20,10 +20,10 @@ import logging
 import cv2
 import numpy as np
 
-from tapkit.builtin.config import ToolChainConfig
-from tapkit.components.tracker import Tracker
+from tapkit.components.tracker import Tracker, TrackInputs
 from tapkit.errors import ConfigError
 from tapkit.tools.motion import ToolMotion, estimate_tool_motion
+from tapkit.trackers.config import ToolChainConfig
 from tapkit.trackers.flow_chain import FlowChainTracker, adjacent_flows
 from tapkit.types import Queries, Tracks
 
@@ -58,28 +58,31 @@ def tissue_flow(flow: np.ndarray, tool: np.ndarray, dilate_px: int, sigma: float
 
 
 class ToolChainTracker(Tracker):
-    """Tracker ``tool_chain``: tool-motion estimate for instruments, flow chain for tissue."""
+    """Tracker ``tool_chain``: tool-motion estimate for instruments, flow chain for tissue.
 
-    def __init__(self, config: ToolChainConfig) -> None:
-        super().__init__(config)
+    Args:
+        config: :class:`~tapkit.trackers.config.ToolChainConfig`.
+    """
 
-    def track(self, context, queries: Queries) -> Tracks:
-        clip = context.clip
-        mask_provider = context.build("mask")
+    uses = ("mask", "flow")
+    config: ToolChainConfig
+
+    def track(self, inputs: TrackInputs, queries: Queries) -> Tracks:
+        clip = inputs.clip
+        mask_provider = inputs.components["mask"]
         if mask_provider is None:
             raise ConfigError(
                 "tracker=tool_chain needs tool masks, but mask=none",
                 hint="set mask=files (the clip's masks), mask=color or mask=sam",
             )
-        flow = context.build("flow")
-        with context.timer.stage("masks"):
+        flow = inputs.components["flow"]
+        with inputs.stage("masks"):
             masks = np.asarray(mask_provider(clip), bool)
-        with context.timer.stage("flow"):
+        with inputs.stage("flow"):
             forward, backward = adjacent_flows(flow, clip.frames, self.config.batch_pairs)
-        with context.timer.stage("tool_motion"):
+        with inputs.stage("tool_motion"):
             motion = estimate_tool_motion(masks, forward, backward, self.config.motion)
-        with context.timer.stage("track"):
-            return self.track_with(queries, masks, forward, backward, motion)
+        return self.track_with(queries, masks, forward, backward, motion)
 
     def track_with(
         self,

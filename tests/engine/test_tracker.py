@@ -130,7 +130,7 @@ def test_unreadable_checkpoint_is_a_clear_error(make_context, tiny_scene, tmp_pa
 
 
 def test_layered_lift_labels_queries_by_the_masks():
-    from tapkit.builtin.config import TTOConfig
+    from tapkit.trackers.config import TTOConfig
     from tapkit.engine.config import LossConfig, RenderConfig
 
     masks = np.zeros((3, 8, 10), bool)

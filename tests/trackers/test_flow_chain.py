@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tapkit.builtin.config import FlowChainConfig
+from tapkit.trackers.config import FlowChainConfig
 from tapkit.testing import TrackerContract
 from tapkit.trackers.flow_chain import FlowChainTracker, sample_flow
 from tapkit.types import Queries

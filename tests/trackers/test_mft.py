@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tapkit.builtin.config import FlowChainConfig, MFTConfig
+from tapkit.trackers.config import FlowChainConfig, MFTConfig
 from tapkit.errors import ConfigError
 from tapkit.testing import TrackerContract
 from tapkit.trackers.flow_chain import FlowChainTracker

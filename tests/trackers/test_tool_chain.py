@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from tools.scenes import H, W, apply, pose, scene
 
-from tapkit.builtin.config import ToolChainConfig
+from tapkit.trackers.config import ToolChainConfig
 from tapkit.errors import ConfigError
 from tapkit.testing import TrackerContract
 from tapkit.tools.motion import estimate_tool_motion
