@@ -4,6 +4,11 @@ Changing one of these breaks third-party plugins: update the snapshot deliberate
 from __future__ import annotations
 
 import inspect
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
 
 from tapkit import hookspecs
 from tapkit.components.deformation import DeformationModel
@@ -12,6 +17,8 @@ from tapkit.components.mask import MaskProvider
 from tapkit.components.matcher import Matcher
 from tapkit.components.rigidity import RigidityPrior
 from tapkit.components.tracker import Tracker
+
+REPO = Path(__file__).resolve().parents[1]
 
 HOOKS = {
     "tapkit_register_components": "(registry: 'Registry') -> 'None'",
@@ -52,3 +59,50 @@ def test_component_base_signatures():
     for base, methods in METHODS.items():
         for name, signature in methods.items():
             assert str(inspect.signature(getattr(base, name))) == signature, (base, name)
+
+
+#: Everything a plugin author imports from ``tapkit.components`` (docs/plugins.md uses it).
+COMPONENTS_API = {
+    "ComponentConfig": "tapkit.components.base",
+    "WeightedConfig": "tapkit.components.base",
+    "FlowSupervisor": "tapkit.components.flow",
+    "Matcher": "tapkit.components.matcher",
+    "MaskProvider": "tapkit.components.mask",
+    "DeformationModel": "tapkit.components.deformation",
+    "RigidityPrior": "tapkit.components.rigidity",
+    "Tracker": "tapkit.components.tracker",
+    "MissingWeights": "tapkit.components.weights",
+    "find_checkpoint": "tapkit.components.weights",
+    "load_checkpoint": "tapkit.components.weights",
+    "Clip": "tapkit.types",
+    "Matches": "tapkit.types",
+    "Queries": "tapkit.types",
+    "Tracks": "tapkit.types",
+}
+
+
+def test_tapkit_components_exports_what_a_plugin_needs():
+    import importlib
+
+    import tapkit.components as components
+
+    assert sorted(components.__all__) == sorted(COMPONENTS_API)
+    for name, module in COMPONENTS_API.items():
+        # The very object its defining module has (no copy, no wrapper).
+        assert getattr(components, name) is getattr(importlib.import_module(module), name), name
+    assert set(COMPONENTS_API) <= set(dir(components))
+    with pytest.raises(AttributeError, match="no attribute 'Matchr'"):
+        components.Matchr  # noqa: B018
+
+
+def test_importing_tapkit_components_stays_light():
+    """A plugin's plugin.py imports ComponentConfig from here; that must not pull in torch
+    (STYLE.md: plugin modules import light). Checked in a fresh interpreter."""
+    code = (
+        "import sys; import tapkit.components; "
+        "from tapkit.components import ComponentConfig, WeightedConfig; "
+        "print(sorted(m for m in ('torch', 'numpy', 'cv2', 'lightning') if m in sys.modules))"
+    )
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                            check=True, cwd=REPO)
+    assert result.stdout.strip() == "[]", result.stdout
