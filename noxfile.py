@@ -22,8 +22,12 @@ PLUGINS = sorted(p.name for p in (ROOT / "plugins").iterdir() if (p / "pyproject
 
 @nox.session
 def lint(session: nox.Session) -> None:
-    """ruff check (lint rules only; the code is not format-checked)."""
-    session.run(PYTHON, "-m", "ruff", "check", "tapkit", "tests", "plugins", "examples", "benchmarks")
+    """ruff check of the whole tree, as .ci/run does (lint rules only; no format check).
+
+    The rules and exclusions are pyproject.toml's [tool.ruff]; extra arguments go to ruff,
+    e.g. ``nox -s lint -- --fix``.
+    """
+    session.run(PYTHON, "-m", "ruff", "check", ".", *session.posargs)
 
 
 @nox.session

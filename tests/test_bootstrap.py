@@ -96,3 +96,21 @@ def test_a_changed_pyproject_reinstalls(checkout: Path) -> None:
         f.write("\n# changed\n")
     assert _run(checkout, free_kib=50 * 1024 * 1024).returncode == 0
     assert len((checkout / ".venv" / "calls.log").read_text().splitlines()) == 2
+
+
+def test_the_dev_tools_ci_runs_are_installed(checkout: Path) -> None:
+    """.ci/run lints with ruff before the tests; ruff must come from what bootstrap installs
+    (the ``dev`` extra of the editable install), or CI fails on a missing module."""
+    tomllib = pytest.importorskip("tomllib", reason="tomllib is in the stdlib from Python 3.11")
+    assert _run(checkout, free_kib=50 * 1024 * 1024).returncode == 0
+    pip = (checkout / ".venv" / "calls.log").read_text().split()
+    extras = next(a for a in pip if a.startswith(".["))  # -e ".[dev,...]"
+    assert "dev" in extras[2:-1].split(",")
+    dev = tomllib.loads((REPO / "pyproject.toml").read_text())["project"][
+        "optional-dependencies"]["dev"]
+    assert any(dep.split(">")[0].split("=")[0].strip() == "ruff" for dep in dev), dev
+
+    ci = (REPO / ".ci" / "run").read_text().splitlines()
+    lint = next(i for i, line in enumerate(ci) if "ruff check ." in line)
+    tests = next(i for i, line in enumerate(ci) if "pytest" in line and "ruff" not in line)
+    assert not ci[lint].lstrip().startswith("#") and lint < tests
