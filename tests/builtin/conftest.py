@@ -7,6 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tapkit import synthetic
+
 #: The shared real data (never copied into the repository; tests skip without it).
 REAL_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "real"
 
@@ -14,7 +16,6 @@ REAL_DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "re
 @pytest.fixture(scope="session")
 def scene():
     """A 16-frame 256x256 synthetic surgical scene (seed 0, medium difficulty), about 2 s."""
-    synthetic = pytest.importorskip("tapkit.synthetic")
     return synthetic.generate_scene(
         synthetic.SceneConfig(seed=0, num_frames=16, width=256, height=256)
     )

@@ -25,7 +25,6 @@ CONF_DATA = Path(__file__).resolve().parents[2] / "conf" / "data"
 
 class TestLoadClip:
     def test_demo_uses_the_surgicalmotion_reader(self, tmp_path):
-        pytest.importorskip("tapkit.synthetic")
         cfg = {"kind": "demo", "num_frames": 5, "width": 64, "height": 48, "seed": 2}
         clip = load_clip(cfg, tmp_path / "cache")
         assert clip.frames.shape == (5, 48, 64, 3) and clip.masks.shape == (5, 48, 64)

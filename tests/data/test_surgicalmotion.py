@@ -7,6 +7,7 @@ import pickle
 import numpy as np
 import pytest
 
+from tapkit import synthetic
 from tapkit.data.surgicalmotion import (
     list_sequences,
     read_surgicalmotion,
@@ -143,13 +144,9 @@ class TestSurgicalMotionErrors:
 
 
 def test_round_trip_with_the_synthetic_writer(tmp_path):
-    synthetic = pytest.importorskip("tapkit.synthetic")
     cfg = synthetic.SceneConfig(seed=1, num_frames=6, width=64, height=48)
     scene = synthetic.generate_scene(cfg)
-    try:
-        folder = synthetic.write_surgicalmotion(scene, tmp_path)
-    except NotImplementedError:
-        pytest.skip("tapkit.synthetic.write_surgicalmotion is not written yet")
+    folder = synthetic.write_surgicalmotion(scene, tmp_path)
     assert list_sequences(tmp_path) == [folder.name]
     clip = read_surgicalmotion(tmp_path, folder.name)
     # Frames are lossy JPEG: equal to OpenCV's own decode of the files, close to the scene.

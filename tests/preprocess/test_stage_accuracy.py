@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from tapkit import synthetic
 from tapkit.builtin.config import DISConfig
 from tapkit.builtin.flow_opencv import DISFlow
 from tapkit.preprocess import PreprocessConfig, preprocess
@@ -13,7 +14,6 @@ from tapkit.types import Clip
 
 @pytest.fixture(scope="module")
 def scene():
-    synthetic = pytest.importorskip("tapkit.synthetic")
     return synthetic.generate_scene(
         synthetic.SceneConfig(seed=1, num_frames=8, width=160, height=128)
     )
