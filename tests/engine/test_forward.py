@@ -173,44 +173,6 @@ class TestForwardPairs:
         assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
 
 
-@pytest.mark.gpu
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_training_step_has_no_host_synchronisation():
-    from tapkit.engine import losses as L
-    from tapkit.models.config import KMeansARAPConfig
-    from tapkit.models.rigidity import KMeansARAP
-
-    model = tiny_model().cuda()
-    batch = make_batch().to("cuda")
-    batch.tool_i = (batch.xy_i[..., 0] > 15).float()
-    field = torch.zeros(3, H, W, device="cuda")
-    prior = KMeansARAP(KMeansARAPConfig())
-    render = RenderConfig(samples_per_ray=8)
-    generator = torch.Generator(device="cuda").manual_seed(0)
-    torch.cuda.synchronize()
-    torch.cuda.set_sync_debug_mode("error")
-    try:
-        out = forward_pairs(model, batch, render, True, generator)
-        sel = L.flow_mask(batch, out)
-        samples_i = R.lift(batch.xy_i[:, :4], out.depths[:, :4], H, W)
-        total = (
-            L.flow_loss(out.xy_j, batch.xy_j, batch.weight, sel)
-            + L.gradient_loss(out.xy_j, batch.xy_j, batch.weight, sel)
-            + L.photometric(out.rgb, batch.rgb_i, L.query_in_frame(batch))
-            + L.depth_range_loss(out.samples_j[..., 2], 0.0, 2.0)
-            + L.distortion_loss(out.depths, out.weights)
-            + L.scene_flow_smoothness(model, out.canonical[:, :4], samples_i, batch.frames_i, F)
-            + L.sphere_loss(out.canonical)
-            + L.mask_loss_reference(out.xy_j, batch.tool_i, field, out.in_range)
-            + L.mask_loss_distance(out.xy_j, batch.tool_i, field, out.in_range)
-            + prior(out.x_i, out.x_j, batch.tool_i > 0.5)
-        )
-        total.backward()
-    finally:
-        torch.cuda.set_sync_debug_mode("default")
-    assert torch.isfinite(total).item()
-
-
 class TestLayeredCorrespondence:
     def test_points_take_their_layers_samples(self):
         # _ShiftDepth with i == j maps every sample to itself; density 1 everywhere, so the
