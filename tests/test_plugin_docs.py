@@ -1,0 +1,103 @@
+"""docs/plugins.md's worked example runs: its file blocks are written out as a package, loaded
+through tapkit's plugin host (TAPKIT_PLUGINS, as the page says), built, validated, and its own
+contract test file is run by pytest. An edit that breaks the example breaks this test."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from tapkit import plugins
+from tapkit.components import Matcher, Matches
+from tapkit.errors import ConfigError
+
+REPO = Path(__file__).resolve().parents[1]
+PAGE = REPO / "docs" / "plugins.md"
+#: A fenced block headed ```<lang> file=<path>: that file of the example package, complete.
+FILE_BLOCK = re.compile(r"^```[a-z]+ file=(\S+)\n(.*?)^```$", re.MULTILINE | re.DOTALL)
+#: The files the walk-through promises (section 1 of the page).
+EXPECTED = {
+    "pyproject.toml", "tapkit_orb/__init__.py", "tapkit_orb/config.py", "tapkit_orb/plugin.py",
+    "tapkit_orb/_core.py", "tests/test_orb_contract.py",
+}
+
+
+def documented_files() -> dict[str, str]:
+    return {path: body for path, body in FILE_BLOCK.findall(PAGE.read_text())}
+
+
+@pytest.fixture
+def example_package(tmp_path, monkeypatch) -> Path:
+    """The page's files under tmp_path, importable, and no stale ``tapkit_orb`` in the way."""
+    root = tmp_path / "tapkit-orb-matcher"
+    for path, body in documented_files().items():
+        (root / path).parent.mkdir(parents=True, exist_ok=True)
+        (root / path).write_text(body)
+    for name in [m for m in sys.modules if m == "tapkit_orb" or m.startswith("tapkit_orb.")]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.syspath_prepend(str(root))
+    yield root
+    for name in [m for m in sys.modules if m == "tapkit_orb" or m.startswith("tapkit_orb.")]:
+        del sys.modules[name]
+
+
+def test_the_page_holds_the_whole_package():
+    assert set(documented_files()) == EXPECTED
+
+
+def test_the_entry_point_names_the_plugin_module():
+    tomllib = pytest.importorskip("tomllib", reason="tomllib is in the stdlib from Python 3.11")
+    project = tomllib.loads(documented_files()["pyproject.toml"])["project"]
+    assert project["entry-points"]["tapkit"] == {"orb": "tapkit_orb.plugin"}
+
+
+def test_the_example_loads_registers_and_builds(example_package, monkeypatch):
+    monkeypatch.setenv(plugins.ENV_PLUGINS, "tapkit_orb.plugin")
+    host = plugins.create_host(autoload=False)
+    assert not host.failures, host.failures
+    (info,) = [p for p in host.plugins if p.module == "tapkit_orb.plugin"]
+    assert info.source == "env"
+    spec = host.registry.get("matcher", "orb")
+    assert spec.plugin == "tapkit_orb.plugin" and spec.target == "tapkit_orb._core.ORBMatcher"
+    # Registering imported only the light modules; the class comes when a run builds it.
+    assert "tapkit_orb._core" not in sys.modules
+
+    matcher = host.registry.build("matcher", {"name": "orb", "max_features": 800})
+    assert isinstance(matcher, Matcher) and matcher.config.max_features == 800
+    from tapkit.testing import textured_pair
+
+    matches = matcher(*textured_pair(height=96, width=128)[:2])
+    assert isinstance(matches, Matches) and len(matches) > 0
+    # describe() records every option, as the page asks (metrics.json and cache keys).
+    assert matcher.describe() == {"name": "orb", "max_features": 800, "max_hamming": 48,
+                                  "checkpoint": "none"}
+
+    # Both documented ways of checking values run before anything is built.
+    with pytest.raises(ConfigError, match="max_hamming=300"):
+        host.registry.build("matcher", {"name": "orb", "max_hamming": 300})
+    with pytest.raises(ConfigError, match="max_features"):
+        host.registry.build("matcher", {"name": "orb", "max_features": 0})
+    with pytest.raises(ConfigError, match="its options are"):
+        host.registry.build("matcher", {"name": "orb", "max_featurs": 10})
+
+
+def test_the_documented_contract_tests_pass(example_package):
+    # Run as a plugin author would: pytest on the package's test file, from its folder (so
+    # none of tapkit's conftest or settings apply), tapkit importable from this checkout.
+    env = {"PYTHONPATH": f"{example_package}:{REPO}", "PATH": "/usr/bin:/bin",
+           "OMP_NUM_THREADS": "1", "TAPKIT_DISABLE_PLUGIN_AUTOLOAD": "1"}
+    result = subprocess.run(
+        [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+         "tests/test_orb_contract.py"],
+        cwd=example_package, env=env, capture_output=True, text=True, timeout=300,
+    )
+    assert result.returncode == 0, result.stdout + result.stderr
+    from tapkit.testing import MatcherContract
+
+    inherited = [name for name in dir(MatcherContract) if name.startswith("test_")]
+    passed = int(re.search(r"(\d+) passed", result.stdout).group(1))
+    assert passed == len(inherited) + 1, result.stdout  # the suite plus the accuracy test
