@@ -53,5 +53,9 @@ def bench(session: nox.Session) -> None:
 
 @nox.session
 def docs(session: nox.Session) -> None:
-    """Check that the docs' doctests run."""
+    """Check that the docs' doctests run, docs/hooks.md is current and the documented examples
+    work (plugins.md's plugin, reference.md's cited sections)."""
+    session.run(PYTHON, "scripts/gen_hooks_doc.py", "--check")
     session.run(PYTHON, "-m", "pytest", "--doctest-modules", "tapkit/eval", "tapkit/types.py")
+    session.run(PYTHON, "-m", "pytest", "tests/test_plugin_docs.py", "tests/test_hooks_doc.py",
+                "tests/test_reference_doc.py", *session.posargs)
