@@ -22,8 +22,12 @@ PLUGINS = sorted(p.name for p in (ROOT / "plugins").iterdir() if (p / "pyproject
 
 @nox.session
 def lint(session: nox.Session) -> None:
-    """ruff check (lint rules only; the code is not format-checked)."""
-    session.run(PYTHON, "-m", "ruff", "check", "tapkit", "tests", "plugins", "examples", "benchmarks")
+    """ruff check of the whole tree, as .ci/run does (lint rules only; no format check).
+
+    The rules and exclusions are pyproject.toml's [tool.ruff]; extra arguments go to ruff,
+    e.g. ``nox -s lint -- --fix``.
+    """
+    session.run(PYTHON, "-m", "ruff", "check", ".", *session.posargs)
 
 
 @nox.session
@@ -49,5 +53,9 @@ def bench(session: nox.Session) -> None:
 
 @nox.session
 def docs(session: nox.Session) -> None:
-    """Check that the docs' doctests run."""
+    """Check that the docs' doctests run, docs/hooks.md is current and the documented examples
+    work (plugins.md's plugin, reference.md's cited sections)."""
+    session.run(PYTHON, "scripts/gen_hooks_doc.py", "--check")
     session.run(PYTHON, "-m", "pytest", "--doctest-modules", "tapkit/eval", "tapkit/types.py")
+    session.run(PYTHON, "-m", "pytest", "tests/test_plugin_docs.py", "tests/test_hooks_doc.py",
+                "tests/test_reference_doc.py", *session.posargs)
