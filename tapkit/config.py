@@ -69,6 +69,7 @@ def register_configs(host: PluginHost, store: ConfigStore | None = None) -> None
         debug: bool = False
         progress: bool = True
         cache_dir: str = "~/.cache/tapkit"
+        size: str = "paper"  # the components' size row (set by preset=: paper, fast, test)
         allow_custom_targets: bool = False
         # Groups: filled by the defaults list (component dataclasses, data YAML).
         data: Any = None

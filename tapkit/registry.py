@@ -148,12 +148,15 @@ class Registry:
 
     # Building -----------------------------------------------------------------------------
 
-    def config_of(self, kind: str, node: Any, key: str | None = None) -> Any:
+    def config_of(self, kind: str, node: Any, key: str | None = None,
+                  size: str | None = None) -> Any:
         """Validate a config node (dict, DictConfig or dataclass) into its dataclass.
 
         The node's ``name`` selects the component. Unknown fields and wrong types are
         reported with the component and field named; ``key`` is the node's place in the
         composed config (default: the kind, e.g. ``flow``; a loss term: ``loss.<term>``).
+        ``size`` is the run's size: the fields the component leaves ``None`` are filled from
+        its size table (:meth:`~tapkit.components.base.ComponentConfig.sized`).
         """
         key = key or kind
         if dataclasses.is_dataclass(node) and not isinstance(node, type):
@@ -184,6 +187,8 @@ class Registry:
             message = str(getattr(exc, "msg", exc)).splitlines()[0]
             raise ConfigError(f"bad value in the {kind}={spec.name} config: {message}",
                               hint=f"its options are: {', '.join(sorted(fields))}") from None
+        if hasattr(config, "sized"):
+            config = config.sized(size)
         # The same checks for every component, a plugin's included: its rules and its
         # dataclass's validate() (tapkit.validate).
         validate_object(config, key)

@@ -244,7 +244,8 @@ def validate_run(cfg: Any, registry: Any) -> ValidConfig:
         if "_target_" in node and cfg.get("allow_custom_targets", False):
             components[kind] = node  # the user's own class, built as given
             continue
-        components[kind] = registry.config_of(kind, node)  # validate_object included
+        # validate_object included; the run's size fills the component's size fields.
+        components[kind] = registry.config_of(kind, node, size=cfg.get("size"))
     loss = cfg.get("loss")
     loss = OmegaConf.to_container(loss, resolve=True) if isinstance(loss, DictConfig) else (
         dict(loss or {}))

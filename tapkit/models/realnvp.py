@@ -343,6 +343,7 @@ class RealNVPDeformation(DeformationModel):
     """
 
     def __init__(self, config: RealNVPConfig, num_frames: int) -> None:
+        config = config.sized()  # widths left unset (a config made in code): the paper's
         super().__init__(config, num_frames)
         if num_frames < 1:
             raise ValueError(f"num_frames must be >= 1, got {num_frames}")

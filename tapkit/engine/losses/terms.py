@@ -139,3 +139,25 @@ class LongTermTerm(LossTerm):
         b, out = inputs.batch, inputs.outputs
         return data.long_term_loss(out.xy_j, b.xy_j, b.weight, data.match_mask(b, out),
                                    inputs.drop_max)
+
+
+def builtin_terms(**nodes: dict) -> list[LossTerm]:
+    """tapkit's built-in terms in the order the engine sums them, each with its defaults
+    updated by ``nodes[name]`` (e.g. ``mask={"value": 1.0, "form": "reference"}``): the terms
+    of :func:`tapkit.engine.fit.fit` outside a run (tests, notebooks).
+
+    Raises:
+        ConfigError: an unknown term or option, or a bad value.
+    """
+    from tapkit.builtin.plugin import tapkit_register_components
+    from tapkit.errors import ConfigError
+    from tapkit.registry import Registry
+
+    registry = Registry()
+    tapkit_register_components(registry)
+    names = registry.names_in_order("loss")
+    unknown = sorted(set(nodes) - set(names))
+    if unknown:
+        raise ConfigError(f"no built-in loss term {unknown[0]!r}", hint=f"the terms: {names}")
+    return [registry.build("loss", {"name": name, **nodes.get(name, {})})
+            for name in names]
