@@ -87,12 +87,36 @@ def _hydra_config_error(exc: BaseException) -> str | None:
     message = str(exc)
     cause = exc.__cause__
     if isinstance(cause, OmegaConfBaseException):
-        message += f"\n{cause}"
+        message += f"\n{cause}" + _moved_key_hint(cause)
         valid = _valid_keys(cause)
         if valid:
             node = (getattr(cause, "full_key", "") or "").rpartition(".")[0] or "this node"
             message += f"\nvalid keys of {node}: {', '.join(valid)}"
     return message
+
+
+#: Keys renamed when loss terms became registered components (tapkit 0.2): old -> new.
+MOVED_KEYS = {
+    "loss.mask_loss": "loss.mask.form",
+    "loss.mask_tissue_weight": "loss.mask.tissue_weight",
+    "loss.mask_margin": "loss.mask.margin",
+    "loss.layer_margin": "loss.layers.margin",
+    "loss.match_fraction": "loss.long_term.match_fraction",
+    "loss.scene_flow_points": "loss.scene_flow.points",
+    "loss.flow_validity": "loss.flow.validity and loss.flow_grad.validity",
+    "loss.layer_split": "render.layer_split",
+    "loss.layered_correspondence": "render.layered_correspondence",
+}
+
+
+def _moved_key_hint(error: BaseException) -> str:
+    """"<old> is now <new>" for a key renamed in the redesign, else ""."""
+    key = str(getattr(error, "full_key", "") or "")
+    if key in MOVED_KEYS:
+        return f"\n{key} is now {MOVED_KEYS[key]}"
+    if key in ("loss.flow", "loss.depth_range", "loss.scene_flow", "loss.sphere"):
+        return f"\na loss term's weight is now {key}.value"
+    return ""
 
 
 def _valid_keys(error: BaseException) -> list[str]:
@@ -135,9 +159,26 @@ def list_plugins(stream=None) -> int:
     return 0
 
 
-def _check_method_chosen(argv: list[str]) -> None:
+def _method_chosen(argv: list[str]) -> bool:
     overrides = [a for a in argv if not a.startswith("-")]
-    if any(a.startswith(("+method=", "method=", "tracker=", "+tracker=")) for a in overrides):
+    return any(a.startswith(("+method=", "method=", "tracker=", "+tracker=")) for a in overrides)
+
+
+def print_usage(stream=None) -> int:
+    """``python -m tapkit --help`` without a method: the usage, the methods and the groups."""
+    from tapkit.config import conf_dir
+
+    stream = sys.stdout if stream is None else stream
+    methods = sorted(p.stem for p in (conf_dir() / "method").glob("*.yaml"))
+    print((__doc__ or "").split("\n\nErrors")[0].strip(), file=stream)
+    print(f"\nmethods (+method=<name>): {', '.join(methods)}", file=stream)
+    print("every option of a method: python -m tapkit +method=<name> --help (Hydra's help) or "
+          "--cfg job (the composed config); docs/config.md lists them", file=stream)
+    return 0
+
+
+def _check_method_chosen(argv: list[str]) -> None:
+    if _method_chosen(argv):
         return
     if any(a.startswith(("--help", "-h", "--cfg", "--info", "--hydra-help", "-c")) for a in argv):
         return
@@ -164,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
 
             print(f"tapkit {tapkit.__version__}")
             return 0
+        if argv[:1] in (["--help"], ["-h"]) and not _method_chosen(argv):
+            return print_usage()
         _check_method_chosen(argv)
         return _run_hydra(argv)
     except _Stopped as stopped:  # an interrupted training run, already reported
