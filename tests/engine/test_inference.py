@@ -1,4 +1,4 @@
-"""track_points / dense_grid_tracks: an identity model keeps every track at its query, and
+"""track_points: an identity model keeps every track at its query, and
 the occlusion score follows a hand-built scene with a moving occluder."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import torch
 from tapkit.components.deformation import DeformationModel
 from tapkit.engine import render as R
 from tapkit.engine.config import RenderConfig
-from tapkit.engine.inference import dense_grid_tracks, grid_points, occlusion_epsilon, track_points
+from tapkit.engine.inference import occlusion_epsilon, track_points
 from tapkit.models.config import RealNVPConfig
 from tapkit.models.realnvp import RealNVPDeformation
 
@@ -181,19 +181,6 @@ class VeilScene(DeformationModel):
         veil = (z > 1.25) & (z < 1.35)
         sigma = torch.where(z >= 1.4, 50.0, torch.where(veil, 0.5, 0.0))
         return torch.full_like(x, 0.5), sigma
-
-
-class TestDenseGrid:
-    def test_grid(self):
-        pts = grid_points(5, 7, 3)
-        assert pts.tolist() == [[0, 0], [3, 0], [6, 0], [0, 3], [3, 3], [6, 3]]
-
-    def test_dense_grid_tracks(self):
-        model = identity_model(num_frames=3)
-        render = RenderConfig(samples_per_ray=4, renormalize=True, max_weight_inference=False)
-        query, xy, score = dense_grid_tracks(model, 1, 10, 3, H, W, render)
-        assert query.shape == (3 * 5, 2) and xy.shape == (15, 3, 2) and score.shape == (15, 3)
-        torch.testing.assert_close(xy, query[:, None].expand(15, 3, 2), rtol=0, atol=1e-3)
 
 
 def test_max_weight_sample_is_the_first_dense_one():

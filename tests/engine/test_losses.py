@@ -124,7 +124,7 @@ class TestPointTerms:
         assert loss.item() == pytest.approx(0.5)
         loss.backward()
         torch.testing.assert_close(pred.grad[0, 0], torch.tensor([0.25, 0.25]))
-        assert L.long_term_loss(pred, target, w, mask).item() == pytest.approx(0.5)
+        assert L.flow_loss(pred, target, w, mask).item() == pytest.approx(0.5)
 
     def test_selections(self):
         batch = _batch()

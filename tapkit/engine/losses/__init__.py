@@ -25,7 +25,6 @@ useful everywhere and which also keeps tissue points off the tools.
 from tapkit.engine.losses.data import (
     flow_loss,
     flow_mask,
-    long_term_loss,
     match_mask,
     photometric,
     query_in_frame,
@@ -48,7 +47,7 @@ from tapkit.engine.schedule import weight_at
 
 __all__ = [
     "REFERENCE_TOOL_THRESHOLD", "depth_range_loss", "distortion_loss", "flow_loss", "flow_mask",
-    "gradient_loss", "layer_loss", "long_term_loss", "mask_loss_distance", "mask_loss_reference",
+    "gradient_loss", "layer_loss", "mask_loss_distance", "mask_loss_reference",
     "masked_l1", "match_mask", "photometric", "query_in_frame", "scene_flow_smoothness",
     "sphere_loss", "tool_distance_field", "weight_at",
 ]

@@ -38,7 +38,8 @@ def flow_loss(
     mask: torch.Tensor,
     drop_max: bool = True,
 ) -> torch.Tensor:
-    """Flow L1 in pixels: mean over kept points of w * mean_xy |pred - target|.
+    """Flow L1 in pixels: mean over kept points of w * mean_xy |pred - target|; the long-term
+    term is the same L1 on the match points (:func:`match_mask`).
 
     Args:
         xy_pred: float [B, N, 2], predicted pixels in frame j.
@@ -47,18 +48,6 @@ def flow_loss(
         mask: bool [B, N], e.g. :func:`flow_mask`.
         drop_max: drop the largest residual.
     """
-    return masked_l1(xy_pred, xy_target, weight, mask, normalize=False, drop_max=drop_max)
-
-
-def long_term_loss(
-    xy_pred: torch.Tensor,
-    xy_target: torch.Tensor,
-    weight: torch.Tensor,
-    mask: torch.Tensor,
-    drop_max: bool = True,
-) -> torch.Tensor:
-    """Long-range match L1 in pixels, as :func:`flow_loss` on the match points
-    (:func:`match_mask`)."""
     return masked_l1(xy_pred, xy_target, weight, mask, normalize=False, drop_max=drop_max)
 
 

@@ -137,8 +137,8 @@ class LongTermTerm(LossTerm):
 
     def __call__(self, inputs: TermInputs) -> torch.Tensor:
         b, out = inputs.batch, inputs.outputs
-        return data.long_term_loss(out.xy_j, b.xy_j, b.weight, data.match_mask(b, out),
-                                   inputs.drop_max)
+        return data.flow_loss(out.xy_j, b.xy_j, b.weight, data.match_mask(b, out),
+                              inputs.drop_max)
 
 
 def builtin_terms(**nodes: dict) -> list[LossTerm]:
