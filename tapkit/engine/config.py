@@ -36,7 +36,7 @@ class Ramp:
 
 @dataclass
 class RenderConfig:
-    """Rays, compositing and correspondences (REFERENCE.md section 2.4)."""
+    """Rays, compositing and correspondences (docs/reference.md §2.4)."""
 
     samples_per_ray: int = 32  # K: depth samples per ray
     min_depth: float = 0.0  # near end of the orthographic depth range
@@ -203,7 +203,7 @@ class LongTermTermConfig(RampedTermConfig):
 
 @dataclass
 class TrainConfig:
-    """Optimisation and sampling (REFERENCE.md section 4)."""
+    """Optimisation and sampling (docs/reference.md §4)."""
 
     steps: int = 100_000  # optimisation steps
     pairs_per_step: int = 8  # B: frame pairs per step
@@ -230,7 +230,7 @@ class TrainConfig:
     tool_match_share: float = 0.0  # share of a pair's match points drawn among its matches
     #                                that start on a tool pixel (when it has any; reference 0)
     match_decay: bool = False  # match points get the pair's interval decay (reference: yes,
-    #                            which mutes the long-term loss where it matters, REFERENCE 7.7)
+    #                            which mutes the long-term loss where it matters, docs/reference.md §7.7)
     # preload flows (torch, in RAM) when they fit; else load lazily
     preload_max_mb: int = field(default=3072, metadata=NOT_TRAINED)
     # frame pairs kept in memory when loading lazily

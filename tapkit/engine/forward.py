@@ -1,4 +1,4 @@
-"""The forward pass of one training step (REFERENCE.md section 2.4, "Training correspondence").
+"""The forward pass of one training step (docs/reference.md §2.4, "Training correspondence").
 
 One pass for the whole batch: B x N rays of K samples in frame i are mapped to the canonical
 volume once, queried for colour and density once, and mapped to frame j once. Each network

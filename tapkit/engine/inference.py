@@ -1,4 +1,4 @@
-"""Point tracking with a trained deformation model (REFERENCE.md section 2.4, "Inference
+"""Point tracking with a trained deformation model (docs/reference.md §2.4, "Inference
 correspondence" and "Occlusion score").
 
 For a query pixel p in frame i, its ray's K deterministic samples are mapped to canonical

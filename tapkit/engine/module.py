@@ -1,5 +1,5 @@
 """The Lightning module of test-time optimisation: the sum of the run's loss terms (every loss
-of REFERENCE.md section 3.2 is one, :mod:`tapkit.engine.losses.terms`) and the reference's
+of docs/reference.md §3.2 is one, :mod:`tapkit.engine.losses.terms`) and the reference's
 optimiser.
 
 The module receives built components (the deformation model, the rigidity prior and the loss

@@ -1,4 +1,4 @@
-"""The orthographic renderer of OmniMotion (REFERENCE.md section 2.4).
+"""The orthographic renderer of OmniMotion (docs/reference.md §2.4).
 
 Points are pseudo-3-D (x_n, y_n, z): normalised pixel coordinates, x_n = 2 x / (W - 1) - 1
 and y_n = 2 y / (H - 1) - 1 (so pixel centres 0 and W - 1 map to -1 and 1), and a pseudo-depth

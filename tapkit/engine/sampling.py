@@ -1,7 +1,7 @@
 """Pair and point sampling of test-time optimisation: :class:`PairSampler` turns the cached
 supervision of a clip into :class:`~tapkit.engine.batch.PairBatch` es.
 
-The rules are the reference's (REFERENCE.md section 4, "Pair and point sampling"), with its
+The rules are the reference's (docs/reference.md §4, "Pair and point sampling"), with its
 crashes removed:
 
 1. frame i uniform over frames that have a flow pair;

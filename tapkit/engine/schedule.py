@@ -2,7 +2,7 @@
 the pair probabilities and weights it implies, the learning-rate decay period and the
 loss-weight ramps (:func:`weight_at`).
 
-These are the reference's rules (REFERENCE.md section 4, "Pair and point sampling" steps 2
+These are the reference's rules (docs/reference.md §4, "Pair and point sampling" steps 2
 and 3.3), written as pure functions so the sampler, the tests and the docs share one copy.
 """
 
@@ -53,7 +53,7 @@ def pair_weight(interval: torch.Tensor, max_int: int) -> torch.Tensor:
 def pair_probabilities(
     stats: torch.Tensor, available: torch.Tensor, max_int: int, adjacent_share: float
 ) -> torch.Tensor:
-    """P(j | i) for every query frame i (REFERENCE.md section 4, step 2).
+    """P(j | i) for every query frame i (docs/reference.md §4, step 2).
 
     Candidates are frames with ``0 < |i - j| <= max_int`` that have a flow. Their
     probabilities are proportional to ``stats[i, j]`` (valid pixels of the pair),

@@ -25,8 +25,8 @@ class RealNVPConfig(ComponentConfig):
     latent code (GaborNet of time), an optional depth/time-conditioned 2-D affine pre-layer,
     and a canonical colour/density GaborNet on contracted canonical points.
 
-    Defaults are the reference sizes (REFERENCE.md section 2), except ``affine_layers``: the
-    reference's affine MLP has 8 layers only because of a misspelt keyword (REFERENCE 2.2,
+    Defaults are the reference sizes (docs/reference.md §2), except ``affine_layers``: the
+    reference's affine MLP has 8 layers only because of a misspelt keyword (docs/reference.md §2.2,
     section 7 item 13); tapkit defaults to the 2 it meant, and ``affine_layers=8`` reproduces
     the released model (2,010,129 bijection parameters). The widths come from the run's
     ``size`` (``preset=fast`` sets ``size: fast``) unless set here.

@@ -1,6 +1,6 @@
 """GaborNet: the multiplicative filter network (Fathony et al. 2021) of OmniMotion.
 
-OmniMotion uses it twice (REFERENCE.md sections 2.1 and 2.3): as the per-frame latent-code
+OmniMotion uses it twice (docs/reference.md §2.1 and §2.3): as the per-frame latent-code
 network of time, and as the canonical colour/density field. The layout and the
 initialisation here are the reference's ``networks/mfn.py`` (``GaborLayer``, ``MFNBase``,
 ``GaborNet``); parameter counts match it exactly.

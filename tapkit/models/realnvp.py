@@ -1,5 +1,5 @@
 """OmniMotion's deformation model: Real-NVP bijections local <-> canonical, one per frame,
-and the canonical colour/density field (REFERENCE.md sections 2.1-2.3).
+and the canonical colour/density field (docs/reference.md §2.1-2.3).
 
 Structure (parameter for parameter the reference's ``NVPSimplified`` + two ``GaborNet``):
 

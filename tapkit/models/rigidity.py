@@ -1,5 +1,5 @@
 """As-rigid-as-possible prior over K-means motion clusters of lifted tool points
-(component ``rigidity=kmeans_arap``; REFERENCE.md sections 3.2, 3.4 and 7.1).
+(component ``rigidity=kmeans_arap``; docs/reference.md §3.2, 3.4 and 7.1).
 
 Per pair, the tool points' composited 3-D positions x_i (frame i) and x_j (mapped to frame
 j) are clustered by their motion features [x_i - x_j, x_i, x_j], so that instruments moving

@@ -7,7 +7,7 @@ from the file kornia would have cached, or from a path.
 Coordinates. The frames are matched at a size whose sides are multiples of 8 (the reference
 floors the frame size to multiples of 8; ``resize_to`` sets the long side instead), and the
 matches are mapped back to pixels of the frames given, which the reference never does
-(REFERENCE.md §7.6). LoFTR's keypoints are in the frame of its reference implementation,
+(docs/reference.md §7.6). LoFTR's keypoints are in the frame of its reference implementation,
 where the centre of pixel (x, y) is at (x + 0.5, y + 0.5) (kornia's LoFTR docstring,
 "Convention"): a corner-origin frame, in which resizing is a pure scaling. So a keypoint k of
 the resized image is at ``k * (W / W_resized) - 0.5`` in tapkit's pixel-centre frame.

@@ -1,4 +1,4 @@
-"""The loss terms of test-time optimisation (REFERENCE.md section 3): their math, one module
+"""The loss terms of test-time optimisation (docs/reference.md §3): their math, one module
 per family, and the registered term objects (:mod:`.terms`) the engine sums.
 
 Every function takes dense tensors and boolean selection masks instead of boolean-indexed
@@ -17,7 +17,7 @@ Reference semantics kept on purpose (switches where tapkit's default differs):
   (the reference's recomputation is about 15% of a step).
 
 Mask losses: :func:`mask_loss_reference` is the reference's one-sided bilinear MSE (no
-gradient away from mask edges, REFERENCE 7.4); :func:`mask_loss_distance` (tapkit's default)
+gradient away from mask edges, docs/reference.md §7.4); :func:`mask_loss_distance` (tapkit's default)
 samples a signed distance field made by :func:`tool_distance_field`, whose gradient is
 useful everywhere and which also keeps tissue points off the tools.
 """

@@ -12,7 +12,7 @@ from tapkit.engine.render import in_frame
 def flow_mask(batch: PairBatch, outputs: PairOutputs, validity: str = "and") -> torch.Tensor:
     """The points the flow terms supervise: flow (not match) points whose target is valid
     and whose prediction is in the frame. ``validity="or"`` reproduces the reference's
-    ``flow_mask | in_range`` (REFERENCE 7.2).
+    ``flow_mask | in_range`` (docs/reference.md §7.2).
 
     Returns:
         bool [B, N].

@@ -47,7 +47,7 @@ def mask_loss_reference(
 
     M_j is frame j's mask sampled bilinearly at the prediction (zeros padding); it has a
     gradient only within a pixel of the mask's edges, and tissue landing on a tool costs
-    nothing (REFERENCE 3.4, 7.4).
+    nothing (docs/reference.md §3.4, 7.4).
 
     Args:
         xy_j_pred: float [B, N, 2], predicted pixels in frame j.
