@@ -14,6 +14,7 @@
 #   python -m tapkit +method=omnimotion
 #   python -m tapkit +method=surgmotion render.samples_per_ray=16 train.steps=800 \
 #     train.interval_growth=0.04          (the previous preset: 2-3x the time)
+size: fast               # component sizes (e.g. realnvp widths: tapkit/models/config.py)
 preprocess:
   matcher_pairs: budget
   match_budget: 300          # matched pairs (SIFT: ~70 ms per pair here)
@@ -35,10 +36,3 @@ render:
 loss:
   scene_flow:
     points: 32      # N / 4
-deformation:                 # realnvp sizes
-  coupling_hidden: 128
-  pe_proj_dim: 128
-  code_dim: 64
-  code_hidden: 128
-  affine_hidden: 128
-  field_hidden: 128

@@ -8,6 +8,7 @@
 #   python -m tapkit +method=surgmotion preset=paper trainer=gpu train.precision=32-true
 # The affine pre-layer keeps its intended 2 layers; +experiment=reference restores the
 # released code's accidental 8 (REFERENCE.md 2.2, 7.13).
+size: paper               # component sizes (e.g. realnvp widths: tapkit/models/config.py)
 train:
   seed: ${seed}              # the run seed (top-level `seed`)
   steps: 100000

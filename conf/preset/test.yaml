@@ -2,6 +2,7 @@
 # Seconds, for CI and smoke tests: 8 frames at 96 px wide, tiny networks, 20 steps.
 # Not a tracker you would use: it only proves the whole pipeline runs.
 #   python -m tapkit +method=surgmotion preset=test flow=dis matcher=sift mask=files
+size: test               # component sizes (e.g. realnvp widths: tapkit/models/config.py)
 data:
   max_frames: 8
   resolution: [96, -1]
@@ -22,12 +23,3 @@ render:
 loss:
   scene_flow:
     points: 8
-deformation:              # realnvp sizes
-  coupling_hidden: 32
-  coupling_layers: 2
-  pe_proj_dim: 32
-  code_dim: 16
-  code_hidden: 32
-  affine_hidden: 32
-  field_hidden: 32
-  field_layers: 2
