@@ -70,6 +70,7 @@ from tapkit.bench.tables import (
     per_video_table,
     write_table,
 )
+from tapkit.data.atomic import atomic_write_text
 from tapkit.errors import TapkitError
 
 log = logging.getLogger("tapkit.bench")
@@ -433,9 +434,7 @@ def _write_plan(
         "launched": [shell_line(c) for c in commands],
         "unfinished": [list(job.overrides) for job in missing],
     }
-    temp = out / ".bench.json.tmp"
-    temp.write_text(json.dumps(plan, indent=2) + "\n", encoding="utf-8")
-    os.replace(temp, out / "bench.json")
+    atomic_write_text(out / "bench.json", json.dumps(plan, indent=2) + "\n")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -26,7 +26,6 @@ Example:
 
 from __future__ import annotations
 
-import hashlib
 from collections import OrderedDict
 from typing import Any
 
@@ -35,6 +34,7 @@ import numpy as np
 
 from tapkit.builtin.config import SIFTConfig
 from tapkit.components.matcher import Matcher
+from tapkit.hashing import array_hash
 from tapkit.types import Matches
 
 #: Consistency passes: the second uses the medians of the first pass's survivors.
@@ -108,15 +108,15 @@ class SIFTMatcher(Matcher):
             nfeatures=int(config.max_features), contrastThreshold=float(config.contrast_threshold)
         )
         self._bf = cv2.BFMatcher(cv2.NORM_L2)
-        self._features: OrderedDict[bytes, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
+        self._features: OrderedDict[str, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
 
     def _detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Keypoints float32 [M, 2] (x, y) and descriptors float32 [M, 128] (None when there
-        are none) of an RGB frame; cached by the frame's content (a digest of its gray pixels
-        and shape), so the same frame is never detected twice."""
+        are none) of an RGB frame; cached by the frame's content (the
+        :func:`~tapkit.hashing.array_hash` of its gray pixels), so the same frame is never
+        detected twice."""
         gray = _gray(image)
-        key = hashlib.blake2b(gray.tobytes(), digest_size=16,
-                              person=str(gray.shape).encode()[:16]).digest()
+        key = array_hash(gray)
         found = self._features.get(key)
         if found is not None:
             self._features.move_to_end(key)

@@ -2,7 +2,7 @@
 
 Each write goes to a temporary file in the destination's own folder (so that the final
 ``os.replace`` is a rename on one file system, which POSIX makes atomic), is flushed and
-fsync'ed, and only then replaces the destination. On any failure the temporary file is removed
+fsync'ed (unless ``durable=False``), and only then replaces the destination. On any failure the temporary file is removed
 and the destination is left as it was (absent, or its previous content). The destination gets
 the permissions of a newly created file (``0o666`` less the umask), not the owner-only ``0600``
 that :func:`tempfile.mkstemp` gives the temporary file.
@@ -20,7 +20,7 @@ from typing import IO
 
 from tapkit.errors import DataError
 
-__all__ = ["atomic_open", "atomic_write_bytes", "atomic_write_text"]
+__all__ = ["atomic_open", "atomic_path", "atomic_write_bytes", "atomic_write_text"]
 
 # Errors that mean "no room", where the hint should say so.
 _DISK_FULL = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC), errno.EFBIG}
@@ -41,12 +41,40 @@ def _write_error(path: Path, exc: OSError) -> DataError:
 
 
 @contextlib.contextmanager
-def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
+def atomic_path(path: str | os.PathLike, *, durable: bool = True) -> Iterator[Path]:
+    """A temporary file name that replaces ``path`` when the ``with`` block succeeds.
+
+    For writers that take a file name rather than a handle (OpenCV's ``VideoWriter``, an
+    ``ffmpeg`` process): the temporary file, already created and empty, lies in ``path``'s folder
+    and ends with ``path``'s suffix (OpenCV picks the container by it), as
+    ``.<stem>.tmp-<random><suffix>``.
+
+    Args:
+        path: the destination; its folder is created if missing.
+        durable: fsync the file and its folder (the default). ``False`` for many small files
+            whose torn copies are found and recomputed after a power cut anyway (the
+            preprocessing cache): the rename stays atomic, only the fsyncs are skipped.
+
+    Yields:
+        The temporary file's path.
+
+    Raises:
+        DataError: on any OSError (disk full, permission, missing folder), naming ``path``.
+            No temporary file is left and ``path`` is untouched.
+    """
+    path = Path(path)
+    with _replacing(path, f".{path.stem}.tmp-", path.suffix, durable) as tmp:
+        yield tmp
+
+
+@contextlib.contextmanager
+def atomic_open(path: str | os.PathLike, mode: str = "wb", *, durable: bool = True) -> Iterator[IO]:
     """Open a temporary file that replaces ``path`` when the ``with`` block succeeds.
 
     Args:
         path: the destination; its folder is created if missing.
         mode: ``"wb"`` or ``"w"`` (text, UTF-8).
+        durable: as in :func:`atomic_path`.
 
     Yields:
         The open temporary file.
@@ -66,25 +94,46 @@ def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[IO]:
     if mode not in ("wb", "w"):
         raise ValueError(f"atomic_open supports mode 'wb' or 'w', got {mode!r}")
     path = Path(path)
-    tmp_name: str | None = None
+    encoding = None if "b" in mode else "utf-8"
+    with _replacing(path, f".{path.name}.", ".tmp", durable) as tmp, open(
+        tmp, mode, encoding=encoding
+    ) as handle:
+        yield handle
+
+
+@contextlib.contextmanager
+def _replacing(path: Path, prefix: str, suffix: str, durable: bool) -> Iterator[Path]:
+    """The one write-then-rename behind :func:`atomic_path` and :func:`atomic_open`.
+
+    Yields the name of a new empty temporary file ``<prefix><random><suffix>`` in ``path``'s
+    folder; after the block, gives it the normal new-file mode, fsyncs it (``durable``) and
+    renames it over ``path``. Any OSError becomes a DataError; on any failure the temporary
+    file is removed.
+    """
+    tmp: Path | None = None
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        encoding = None if "b" in mode else "utf-8"
-        with os.fdopen(fd, mode, encoding=encoding) as handle:
-            yield handle
-            handle.flush()
-            os.fchmod(handle.fileno(), _new_file_mode())
-            os.fsync(handle.fileno())
-        os.replace(tmp_name, path)
-        tmp_name = None
-        _fsync_folder(path.parent)
+        fd, name = tempfile.mkstemp(prefix=prefix, suffix=suffix, dir=path.parent)
+        os.close(fd)
+        tmp = Path(name)
+        yield tmp
+        os.chmod(tmp, _new_file_mode())
+        if durable:
+            fd = os.open(tmp, os.O_WRONLY)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        os.replace(tmp, path)
+        tmp = None
+        if durable:
+            _fsync_folder(path.parent)
     except OSError as exc:
         raise _write_error(path, exc) from exc
     finally:
-        if tmp_name is not None:
+        if tmp is not None:
             with contextlib.suppress(OSError):
-                os.unlink(tmp_name)
+                os.unlink(tmp)
 
 
 def _new_file_mode() -> int:
@@ -122,13 +171,13 @@ def _fsync_folder(folder: Path) -> None:
         os.close(fd)
 
 
-def atomic_write_bytes(path: str | os.PathLike, data: bytes) -> None:
+def atomic_write_bytes(path: str | os.PathLike, data: bytes, *, durable: bool = True) -> None:
     """Write ``data`` to ``path`` atomically (see :func:`atomic_open`)."""
-    with atomic_open(path, "wb") as handle:
+    with atomic_open(path, "wb", durable=durable) as handle:
         handle.write(data)
 
 
-def atomic_write_text(path: str | os.PathLike, text: str) -> None:
+def atomic_write_text(path: str | os.PathLike, text: str, *, durable: bool = True) -> None:
     """Write UTF-8 ``text`` to ``path`` atomically (see :func:`atomic_open`)."""
-    with atomic_open(path, "w") as handle:
+    with atomic_open(path, "w", durable=durable) as handle:
         handle.write(text)

@@ -40,13 +40,11 @@ computed again (:mod:`tapkit.preprocess.integrity`).
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import json
 import logging
 import os
 import re
-import tempfile
 import zipfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -54,6 +52,12 @@ from typing import Any
 
 import numpy as np
 
+from tapkit.data.atomic import atomic_write_bytes
+from tapkit.hashing import (
+    array_hash,  # noqa: F401 - importable from here until tapkit.engine.tracker uses tapkit.hashing
+    digest,
+    file_fingerprint,
+)
 from tapkit.preprocess.chain import ChainedFlow, DirectFlow
 from tapkit.preprocess.config import MATCH_FIELDS, NON_KEY_FIELDS, PreprocessConfig
 from tapkit.preprocess.integrity import reading
@@ -70,45 +74,8 @@ Pair = tuple[int, int]
 # Keys -----------------------------------------------------------------------------------------
 
 
-def _digest(document: Any) -> str:
-    text = json.dumps(document, sort_keys=True, default=str, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
-
-
-def array_hash(array: np.ndarray | None) -> str | None:
-    """SHA-256 of an array's bytes, shape and dtype (None for None)."""
-    if array is None:
-        return None
-    array = np.ascontiguousarray(array)
-    digest = hashlib.sha256(f"{array.shape}|{array.dtype}|".encode())
-    digest.update(memoryview(array.reshape(-1).view(np.uint8)))
-    return digest.hexdigest()
-
-
 #: ``checkpoint`` values that name no file: a weight-free, random-weight or unresolved one.
 _NO_CHECKPOINT_FILE = frozenset({"", "auto", "none", "random", "null"})
-
-#: Bytes read at each end of a checkpoint file for its digest.
-_CHECKPOINT_END_BYTES = 1 << 20
-
-
-def file_fingerprint(path: Path) -> dict[str, Any]:
-    """Size and SHA-256 of the first and last MiB of a file (the whole file if under 2 MiB).
-
-    Cheap on multi-GB checkpoints and content-based, so a copy or ``touch`` keeps the cache
-    while a different file at the same path does not. A torch checkpoint is a zip whose
-    directory, at the end of the file, holds a CRC-32 of every tensor: the last MiB changes
-    whenever any weight does.
-    """
-    size = path.stat().st_size
-    digest = hashlib.sha256(f"{size}|".encode())
-    with path.open("rb") as handle:
-        digest.update(handle.read(_CHECKPOINT_END_BYTES))
-        if size > _CHECKPOINT_END_BYTES:
-            handle.seek(max(_CHECKPOINT_END_BYTES, size - _CHECKPOINT_END_BYTES))
-            digest.update(handle.read())
-    return {"size": size, "sha256_ends": digest.hexdigest()}
-
 
 def checkpoint_fingerprint(
     component: Any, described: Mapping[str, Any] | None = None
@@ -212,8 +179,8 @@ def mask_key_document(masks: Any, clip_masks_hash: str | None) -> dict[str, Any]
 
 
 def key_of(document: dict[str, Any]) -> str:
-    """The 16-hex-digit key of a key document."""
-    return _digest(document)
+    """The 16-hex-digit key of a key document (compact JSON, as the keys have always been)."""
+    return digest(document, separators=(",", ":"))
 
 
 def clip_folder_name(name: str, frames_hash: str) -> str:
@@ -222,36 +189,25 @@ def clip_folder_name(name: str, frames_hash: str) -> str:
     return f"{safe[:60]}-{frames_hash[:12]}"
 
 
-# Atomic files ---------------------------------------------------------------------------------
+# Files ----------------------------------------------------------------------------------------
 
 
-def atomic_write(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file and ``os.replace``."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except OSError:
-            pass
-        raise
+def save_bytes(path: Path, data: bytes) -> None:
+    """Write one cache file atomically but without fsync: thousands of small files, and a file
+    torn by a power cut is found and recomputed (:mod:`tapkit.preprocess.integrity`). A full
+    disk raises :class:`~tapkit.errors.DataError` like every other write."""
+    atomic_write_bytes(path, data, durable=False)
 
 
 def save_npz(path: Path, **arrays: np.ndarray) -> None:
     """Atomically write an uncompressed npz (flows compress poorly; speed matters more)."""
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
-    atomic_write(path, buffer.getvalue())
+    save_bytes(path, buffer.getvalue())
 
 
 def save_json(path: Path, document: dict[str, Any]) -> None:
-    atomic_write(
-        path, (json.dumps(document, indent=1, sort_keys=True, default=str) + "\n").encode()
-    )
+    save_bytes(path, (json.dumps(document, indent=1, sort_keys=True, default=str) + "\n").encode())
 
 
 def load_json(path: Path) -> dict[str, Any] | None:
@@ -301,9 +257,6 @@ class FlowCache:
     def direct_path(self, i: int, j: int) -> Path:
         return self.direct_dir / pair_name(i, j)
 
-    def has_direct(self, i: int, j: int) -> bool:
-        return self.direct_path(i, j).is_file()
-
     def write_direct(self, i: int, j: int, pair: DirectFlow) -> None:
         save_npz(
             self.direct_path(i, j),
@@ -325,9 +278,6 @@ class FlowCache:
     # chained flows
     def chain_path(self, i: int, j: int) -> Path:
         return self.chain_dir / pair_name(i, j)
-
-    def has_chain(self, i: int, j: int) -> bool:
-        return self.chain_path(i, j).is_file()
 
     def write_chain(self, i: int, j: int, chained: ChainedFlow) -> None:
         save_npz(

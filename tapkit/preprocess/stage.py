@@ -448,7 +448,7 @@ def _counts_stage(schedule: FlowSchedule, store: c.FlowCache, config: Preprocess
             cycle = store.read_chain(i, j, values=False).valid
         counts.add(i, j, cycle | occluded)
     # count_maps.npy first: counts.npz is the completion marker of this stage.
-    c.atomic_write(store.count_maps_path, _npy_bytes(counts.count_maps))
+    c.save_bytes(store.count_maps_path, _npy_bytes(counts.count_maps))
     c.save_npz(store.counts_path, pair_stats=counts.pair_stats)
 
 

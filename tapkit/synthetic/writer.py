@@ -16,7 +16,6 @@ so its presence with the right hash means the sequence is complete.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import io
 import json
 import pickle
@@ -27,6 +26,7 @@ import cv2
 import numpy as np
 
 from tapkit.data.atomic import atomic_write_bytes
+from tapkit.hashing import digest
 from tapkit.synthetic.scene import SceneConfig, SyntheticScene, generate_scene
 
 __all__ = ["GENERATOR_VERSION", "config_hash", "ensure_demo", "write_surgicalmotion"]
@@ -49,8 +49,7 @@ def config_hash(cfg: SceneConfig) -> str:
     for knob, renders_as_before in _NEUTRAL_KNOBS.items():
         if renders_as_before(config):
             del config[knob]
-    payload = json.dumps({"config": config, "version": GENERATOR_VERSION}, sort_keys=True)
-    return hashlib.sha256(payload.encode()).hexdigest()[:16]
+    return digest({"config": config, "version": GENERATOR_VERSION})
 
 
 def _encode(ext: str, image: np.ndarray, params: list[int] | None = None) -> bytes:

@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import logging
 import os
-import uuid
 from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from tapkit.data.atomic import atomic_write_bytes
 from tapkit.errors import TapkitError
 from tapkit.types import TISSUE, TOOL, UNKNOWN, Tracks
 from tapkit.viz.overlay import (
@@ -48,13 +48,7 @@ def write_png(path: str | os.PathLike, image: np.ndarray) -> Path:
     ok, encoded = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]))
     if not ok:
         raise TapkitError(f"could not encode {path.name} as PNG")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temp = path.with_name(f".{path.stem}.tmp-{uuid.uuid4().hex[:8]}{path.suffix}")
-    try:
-        temp.write_bytes(encoded.tobytes())
-        os.replace(temp, path)
-    finally:
-        temp.unlink(missing_ok=True)
+    atomic_write_bytes(path, encoded.tobytes())
     return path
 
 

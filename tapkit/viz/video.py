@@ -24,7 +24,6 @@ import os
 import shutil
 import subprocess
 import tempfile
-import uuid
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -32,6 +31,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from tapkit.data.atomic import atomic_path
 from tapkit.errors import TapkitError
 
 log = logging.getLogger(__name__)
@@ -184,11 +184,6 @@ def _warn_fallback_once() -> None:
         "(`apt-get install ffmpeg`, `conda install ffmpeg`, `brew install ffmpeg`) or "
         "`pip install imageio-ffmpeg` (a static ffmpeg tapkit finds by itself)."
     )
-
-
-def _temporary_sibling(path: Path) -> Path:
-    # Same folder (so os.replace is atomic), same suffix (OpenCV picks the container by it).
-    return path.with_name(f".{path.stem}.tmp-{uuid.uuid4().hex[:8]}{path.suffix}")
 
 
 def _even_padded(frame: np.ndarray) -> np.ndarray:
@@ -355,19 +350,13 @@ def write_video(
             _warn_fallback_once()
         encoder = "opencv:mp4v"
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    temp = _temporary_sibling(path)
     backend, _, detail = encoder.partition(":")
-    try:
+    with atomic_path(path) as temp:
         if backend == "ffmpeg":
             count, width, height = _write_ffmpeg(temp, iterator, first, fps, detail)
             encoder = "ffmpeg:libx264"
         else:
             count, width, height = _write_opencv(temp, iterator, first, fps, detail)
-        os.replace(temp, path)
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            temp.unlink()
     info = VideoInfo(
         path=path,
         codec="mpeg4" if encoder == "opencv:mp4v" else "h264",
