@@ -4,7 +4,7 @@
   per-video values (as the SurgMotion paper averages; a video whose group has no visible
   ground truth is left out of that cell's mean, and the cell says over how many videos).
 - Table II: the same on the *challenging cases*, the videos where a baseline's δ_avg on tools
-  is under 75 % (REFERENCE.md §6; the baseline is the paper's chained-flow "RAFT" row,
+  is under 75 % (docs/reference.md §6; the baseline is the paper's chained-flow "RAFT" row,
   ``flow_chain`` here).
 - Table III: the ablations, built by :func:`tapkit.bench.ablation.ablation_table`.
 
@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from tapkit.bench.collect import RunRecord
+from tapkit.data.atomic import atomic_write_text
 
 log = logging.getLogger(__name__)
 
@@ -236,8 +237,6 @@ def write_table(table: Table, folder: str | os.PathLike, stem: str) -> list[Path
         if not text:
             continue
         path = folder / f"{stem}{suffix}"
-        temp = path.with_name(f".{path.name}.tmp")
-        temp.write_text(text, encoding="utf-8")
-        os.replace(temp, path)
+        atomic_write_text(path, text)
         written.append(path)
     return written
