@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tapkit.data.grid import point_grid
 from tapkit.errors import DataError
 from tapkit.types import TISSUE, TOOL, UNKNOWN, Clip, Queries
 
@@ -242,8 +243,7 @@ def grid_queries(
             f"a grid with step {step} and margin {margin} has no point in a {width}x{height} frame",
             hint="use a smaller data.grid_step or margin",
         )
-    gy, gx = np.meshgrid(ys, xs, indexing="ij")
-    xy = np.stack([gx.ravel(), gy.ravel()], axis=1)
+    xy = point_grid(xs, ys).reshape(-1, 2)
     group = None
     if masks is not None:
         if not 0 <= t < len(masks):

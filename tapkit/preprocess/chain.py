@@ -31,9 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tapkit.data.grid import pixel_grid
 from tapkit.preprocess.config import PreprocessConfig
 from tapkit.preprocess.cycle import appearance_consistent
-from tapkit.preprocess.warp import inside, pixel_grid, sample
+from tapkit.preprocess.warp import inside, sample
 
 # The bilinear sample of a 0/1 mask is 1 only if every neighbour with non-zero weight is 1.
 # cv2.remap weights are multiples of 1/1024, so this tolerance separates "all ones" exactly.

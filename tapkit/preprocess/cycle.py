@@ -33,8 +33,9 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from tapkit.data.grid import pixel_grid
 from tapkit.preprocess.config import PreprocessConfig
-from tapkit.preprocess.warp import inside, pixel_grid, sample
+from tapkit.preprocess.warp import inside, sample
 
 
 def cycle_check(

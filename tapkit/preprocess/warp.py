@@ -12,12 +12,6 @@ import cv2
 import numpy as np
 
 
-def pixel_grid(height: int, width: int) -> np.ndarray:
-    """float32 [H, W, 2]: the (x, y) position of every pixel centre."""
-    xs, ys = np.meshgrid(np.arange(width, dtype=np.float32), np.arange(height, dtype=np.float32))
-    return np.stack([xs, ys], axis=-1)
-
-
 def sample(field: np.ndarray, positions: np.ndarray) -> np.ndarray:
     """Bilinear samples of ``field`` at ``positions``.
 

@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from tapkit.data.grid import pixel_grid
 from tapkit.preprocess import PreprocessConfig, preprocess
-from tapkit.preprocess.warp import inside, pixel_grid
+from tapkit.preprocess.warp import inside
 
 VELOCITY = np.array([1.5, -0.5], np.float32)
 
