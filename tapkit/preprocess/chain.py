@@ -1,4 +1,4 @@
-"""Chaining of cycle-consistent adjacent flows into long-range flows (REFERENCE.md 5.4).
+"""Chaining of cycle-consistent adjacent flows into long-range flows (docs/reference.md §5.4).
 
 One *sweep* starts at frame i and walks j = i + s, i + 2s, ... (s = +1 forward, -1 backward)
 up to ``max_interval`` frames away, keeping an accumulated flow F (frame i -> frame j) and a
@@ -17,7 +17,7 @@ validity mask V:
    only pixels where the bilinear sample of the adjacent cycle mask is exactly 1 (all four
    neighbours consistent).
 
-Unlike the reference (REFERENCE.md 7.23), nothing is overwritten: direct flows stay as the
+Unlike the reference (docs/reference.md §7.23), nothing is overwritten: direct flows stay as the
 supervisor gave them, and the chained result is stored separately (:mod:`tapkit.preprocess.cache`).
 The reference saves F everywhere, garbage included; tapkit keeps the direct flow where the chain
 is not valid, and uses F only where V says it is (``replaced``). For pairs with no direct flow

@@ -1,6 +1,6 @@
 """The ``preprocess`` config node: which pairs get flow and matches, and how they are filtered.
 
-The defaults reproduce the reference's filtering rules (REFERENCE.md section 5: 3 px cycle
+The defaults reproduce the reference's filtering rules (docs/reference.md §5: 3 px cycle
 check, occluded-but-reliable for intervals under 3, chaining with the RGB check < 0.3) on the
 reference's all-pairs schedule. ``schedule="window"`` is the cheaper alternative
 (docs/preprocessing.md gives the costs of both).
@@ -37,7 +37,7 @@ class PreprocessConfig:
     batch_pairs: int = 8  # ordered pairs per flow-supervisor call: batch_pairs // 2 frame pairs,
     #                       each in both directions (at least one pair)
 
-    # Filtering (REFERENCE.md 5.3) ------------------------------------------------------------
+    # Filtering (docs/reference.md §5.3) -------------------------------------------------
     cycle_threshold: float = 3.0  # px: forward-backward discrepancy below this is consistent
     occlusion_factor: float = 1.5  # occluded-but-reliable needs a first-cycle error above
     #                                 cycle_threshold * this (reference 4.5 px)
@@ -51,7 +51,7 @@ class PreprocessConfig:
     #                                    are compared by mean colour instead of correlation
     appearance_flat_rgb: float = 0.1  # ... and pass when the mean RGB distance is under this
 
-    # Chaining (REFERENCE.md 5.4) -------------------------------------------------------------
+    # Chaining (docs/reference.md §5.4) --------------------------------------------------
     chain: bool = True  # chain cycle-consistent adjacent flows (reference: always on)
     chain_rgb_threshold: float = 0.3  # chained pixels need RGB L2 distance (in [0,1]) below this
 

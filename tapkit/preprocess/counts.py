@@ -1,4 +1,5 @@
-"""Pair statistics and per-pixel count maps (REFERENCE.md 5.3, used by the sampler, section 4).
+"""Pair statistics and per-pixel count maps (docs/reference.md §5.3, used by the
+sampler, §4).
 
 A pixel of a pair is *valid* when it is cycle-consistent (after chaining, where chaining ran)
 or occluded-but-reliable; the two are disjoint, so this equals the reference's sum of both

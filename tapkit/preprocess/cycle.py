@@ -1,6 +1,6 @@
 """Forward-backward cycle consistency of a flow pair, and the optional appearance check.
 
-Rules (REFERENCE.md 5.3, ``filter_raft.py`` of the reference), for a pixel p of frame i with
+Rules (docs/reference.md §5.3, ``filter_raft.py`` of the reference), for a pixel p of frame i with
 target q = p + f_ij(p):
 
 - **cycle-consistent** when ``|f_ij(p) + f_ji(q)| < cycle_threshold`` (3 px), f_ji sampled

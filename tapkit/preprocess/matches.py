@@ -14,7 +14,7 @@ Flow check (``match_flow_check``): where the pair has flow and the flow is valid
 lands more than ``match_flow_check_px`` from where the flow goes is dropped: the two sources
 disagree, and cycle-valid flow is the more reliable of the two at intervals it reaches. Matches
 where there is no valid flow are kept: they are exactly what the matcher is for. The reference
-has no check beyond LoFTR's confidence (REFERENCE.md 7.6).
+has no check beyond LoFTR's confidence (docs/reference.md §7.6).
 """
 
 from __future__ import annotations

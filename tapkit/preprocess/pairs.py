@@ -3,7 +3,7 @@
 Two schedules (``preprocess.schedule``), for a clip of T frames, ``max_interval`` = M
 (default T - 1):
 
-``"all"`` (the reference, REFERENCE.md 5.1)
+``"all"`` (the reference, docs/reference.md §5.1)
     Direct flow for every ordered pair with 1 <= |i - j| <= M. Flow-supervisor calls:
     ``sum_{d=1..M} 2 (T - d)``, which is T (T - 1) for M = T - 1: 3,540 for T = 60 and 62,250
     for T = 250. With chaining on, chained flow improves the direct flow where the latter is

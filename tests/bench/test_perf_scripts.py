@@ -137,7 +137,7 @@ def test_bench_inference_quick(tmp_path):
             assert "error" not in timed, timed
             for key in ("s_per_point_frame", "floor_s_per_point_frame", "achieved_gflops"):
                 assert positive(timed[key]), key
-    # The reference's rule at its own sizes (REFERENCE.md 8.1/8.5, 2-layer affine).
+    # The reference's rule at its own sizes (docs/reference.md §8.1/§8.5, 2-layer affine).
     paper = result["presets"]["paper"]
     assert paper["macs_per_sample"]["bijection_reference"] == 1_410_816
     assert paper["macs_per_sample"]["field"] == 794_624
