@@ -2,7 +2,8 @@
 
 :mod:`tapkit.eval.tapvid` re-implements tapnet's ``compute_tapvid_metrics`` and query samplers
 with their exact semantics; :mod:`tapkit.eval.protocol` scores a run's tracks (256x256 rescale,
-tools / tissue / all, sparse labels) under a named :class:`ScoreProtocol`. numpy only.
+tools / tissue / all, sparse labels) under a named :class:`ScoreProtocol`
+(:mod:`tapkit.eval.rules`), counting the entries :mod:`tapkit.eval.entries` builds. numpy only.
 """
 
 from tapkit.eval.protocol import (

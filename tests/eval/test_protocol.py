@@ -9,7 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tapkit.eval import entries as entries_module
 from tapkit.eval import protocol as protocol_module
+from tapkit.eval import rules as rules_module
 from tapkit.eval.protocol import (
     OutOfBoundsRule,
     ScoreProtocol,
@@ -402,8 +404,9 @@ class TestInterface:
         with pytest.raises(ValueError):
             score_tracks(**kwargs)
 
-    def test_doctests_pass(self):
-        result = doctest.testmod(protocol_module, optionflags=doctest.NORMALIZE_WHITESPACE)
+    @pytest.mark.parametrize("module", [protocol_module, rules_module, entries_module])
+    def test_doctests_pass(self, module):
+        result = doctest.testmod(module, optionflags=doctest.NORMALIZE_WHITESPACE)
         assert result.attempted > 0 and result.failed == 0
 
 
