@@ -10,7 +10,9 @@ import sys
 import pytest
 
 from tapkit.preprocess import PreprocessConfig, preprocess
+from tapkit.preprocess import progress as pair_progress_module
 from tapkit.preprocess import stage as stage_module
+from tapkit.progress import format_duration
 
 CONFIG = PreprocessConfig(batch_pairs=2)
 LINE = re.compile(r"^(flow|chain|match): (\d+)/(\d+) pairs \(\d+ %\), [\d.]+ pairs/s, .*ETA ")
@@ -61,7 +63,7 @@ class TestProgressLog:
     ):
         # A clock that moves 31 s per reading: every update is past the 30 s interval.
         ticks = iter(range(0, 10**6, 31))
-        monkeypatch.setattr(stage_module, "_clock", lambda: float(next(ticks)))
+        monkeypatch.setattr(pair_progress_module, "_clock", lambda: float(next(ticks)))
         caplog.set_level(logging.INFO, logger=stage_module.__name__)
         config = PreprocessConfig(batch_pairs=2, chain=False, max_interval=1)
         preprocess(clip, make_flow(clip.frames), None, None, config, tmp_path)
@@ -90,4 +92,4 @@ class TestProgressLog:
 
     @pytest.mark.parametrize(("seconds", "text"), [(5, "5s"), (65, "1m05s"), (3600 + 120, "1h02m")])
     def test_duration(self, seconds, text):
-        assert stage_module.format_duration(seconds) == text
+        assert format_duration(seconds) == text
