@@ -20,6 +20,10 @@ long-term terms on or off, ``+experiment/ablation=<row>``) on every clip. Then
 (per-video metric plots), ``OUT/compare/<clip>.mp4`` (methods side by side) and
 ``OUT/benchmark.md`` (everything in one page). Extra ``key=value`` arguments go to every run
 (``hydra.*`` / ``hydra/...`` ones only to the launch). docs/benchmark.md has the details.
+
+This module is the command line; jobs are planned in :mod:`tapkit.bench.suite`, launched by
+:mod:`tapkit.bench.launch`, read back by :mod:`tapkit.bench.collect` and reported by
+:mod:`tapkit.bench.report`.
 """
 
 from __future__ import annotations
@@ -28,22 +32,13 @@ import argparse
 import json
 import logging
 import os
-import subprocess
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
 
-from tapkit.bench.ablation import ablation_table
-from tapkit.bench.collect import (
-    RunRecord,
-    find_runs,
-    missing_jobs,
-    per_video_rows,
-    read_clip,
-    read_tracks,
-    records_for_jobs,
-)
+from tapkit.bench.collect import find_runs, missing_jobs, records_for_jobs
+from tapkit.bench.launch import launch, split_overrides
+from tapkit.bench.report import write_outputs
 from tapkit.bench.suite import (
     ABLATION_ROWS,
     LAUNCHERS,
@@ -54,29 +49,16 @@ from tapkit.bench.suite import (
     ablation_jobs,
     build_jobs,
     check_launcher_installed,
-    multirun_command,
-    product_blocks,
     shell_line,
     surgicalmotion_cases,
     synthetic_cases,
     tapvid_cases,
 )
-from tapkit.bench.tables import (
-    CHALLENGING_THRESHOLD,
-    DEFAULT_BASELINE,
-    Table,
-    challenging_table,
-    main_table,
-    per_video_table,
-    write_table,
-)
+from tapkit.bench.tables import CHALLENGING_THRESHOLD, DEFAULT_BASELINE
 from tapkit.data.atomic import atomic_write_text
 from tapkit.errors import TapkitError
 
 log = logging.getLogger("tapkit.bench")
-
-#: Metrics plotted per video.
-PLOTTED_METRICS = ("average_jaccard", "average_pts_within_thresh", "occlusion_accuracy")
 
 
 def _split_list(text: str | None) -> list[str]:
@@ -181,171 +163,6 @@ def suite_cases(args: argparse.Namespace) -> list[Case]:
     if not args.path:
         raise TapkitError("--suite tapvid needs --path FILE.pkl (or FILE.npz)")
     return tapvid_cases(args.path, _split_list(args.videos) or None)
-
-
-def split_overrides(overrides: Sequence[str]) -> tuple[list[str], list[str]]:
-    """(task overrides, launch-only ``hydra.*`` / ``hydra/...`` overrides)."""
-    task, hydra = [], []
-    for override in overrides:
-        if "=" not in override:
-            raise TapkitError(f"{override!r} is not a key=value override")
-        key = override.split("=", 1)[0].lstrip("+~")
-        (hydra if key == "hydra" or key.startswith(("hydra.", "hydra/")) else task).append(override)
-    return task, hydra
-
-
-def next_launch_number(runs: Path) -> int:
-    """One past the highest ``runs/launch-NNN`` number (1 for a new folder)."""
-    numbers = [
-        int(p.name.split("-", 1)[1])
-        for p in runs.glob("launch-*")
-        if p.name.split("-", 1)[1].isdigit()
-    ]
-    return max(numbers, default=0) + 1
-
-
-def launch(
-    missing: Sequence[Job],
-    runs: Path,
-    options: LaunchOptions,
-    dry_run: bool = False,
-    run: Callable[[list[str]], int] | None = None,
-) -> list[list[str]]:
-    """Launch the missing jobs, one multirun per product block; returns the commands.
-
-    A failing multirun is logged and the next block still runs: the tables say what is missing.
-    """
-    run = run or (lambda argv: subprocess.run(argv, check=False).returncode)
-    commands = []
-    first = next_launch_number(runs)
-    for index, block in enumerate(product_blocks(missing)):
-        sweep_dir = runs / f"launch-{first + index:03d}"
-        argv = multirun_command(block, sweep_dir, options)
-        commands.append(argv)
-        log.info("launch: %s", shell_line(argv))
-        if dry_run:
-            continue
-        sweep_dir.mkdir(parents=True, exist_ok=True)  # reserves the number before the run
-        status = run(argv)
-        if status != 0:
-            log.warning("the multirun in %s exited with status %d", sweep_dir, status)
-    return commands
-
-
-def comparison_videos(
-    records: Sequence[RunRecord],
-    folder: Path,
-    codec: str = "auto",
-    load_clip: Callable[[Path], Any] = read_clip,
-) -> dict[str, dict]:
-    """One side-by-side video per clip, every method's tracks on the clip's frames.
-
-    Returns:
-        clip name -> the written video's description (path, codec ...).
-    """
-    from tapkit.viz import write_side_by_side
-
-    by_clip: dict[str, list[RunRecord]] = {}
-    for record in records:
-        by_clip.setdefault(str(record.sequence), []).append(record)
-    written = {}
-    for name, runs in by_clip.items():
-        try:
-            clip = load_clip(runs[0].run_dir)
-            tracks_by_method, group = {}, None
-            for record in runs:
-                tracks, run_group = read_tracks(record.run_dir)
-                if tracks.num_frames != clip.num_frames or (
-                    group is not None and len(run_group) != len(group)
-                ):
-                    log.warning(
-                        "%s: %s tracks do not match the clip; left out of the video",
-                        name,
-                        record.method,
-                    )
-                    continue
-                group = run_group if group is None else group
-                tracks_by_method[str(record.method)] = tracks
-            if not tracks_by_method:
-                continue
-            info = write_side_by_side(
-                folder / f"{_safe_name(name)}.mp4",
-                clip.frames,
-                tracks_by_method,
-                group,
-                clip.fps,
-                codec=codec,
-            )
-            written[name] = info.to_dict()
-        except TapkitError as error:
-            log.warning("no comparison video for %s: %s", name, error)
-    return written
-
-
-def _safe_name(name: str) -> str:
-    return "".join(c if c.isalnum() or c in "-_." else "_" for c in name) or "clip"
-
-
-def write_outputs(
-    records: Sequence[RunRecord],
-    out: Path,
-    methods: Sequence[str],
-    baseline: str,
-    threshold: float,
-    videos: bool = True,
-    codec: str = "auto",
-    ablation_records: Sequence[RunRecord] = (),
-) -> list[Table]:
-    """Tables, plots, comparison videos and OUT/benchmark.md from the chosen runs.
-
-    ``records`` are the methods' runs (Tables I and II, plots, videos); ``ablation_records``
-    the ablation rows' runs (Table III, left out when there are none).
-    """
-    from tapkit.viz import plot_per_video_metrics
-    from tapkit.viz.plots import metric_label
-
-    tables_dir, plots_dir = out / "tables", out / "plots"
-    tables = [
-        main_table(records, methods),
-        challenging_table(records, methods, baseline, threshold),
-    ]
-    ablations = ablation_table([r.run_dir for r in ablation_records]) if ablation_records else None
-    if ablations is not None:
-        tables.append(ablations)
-    stems = ["table1_main", "table2_challenging", "table3_ablation"]
-    for table, stem in zip(tables, stems):
-        write_table(table, tables_dir, stem)
-    appendix = per_video_table(records)
-    write_table(appendix, tables_dir, "per_video")
-
-    plots = []
-    rows = [row for row in per_video_rows(records) if row["group"] in ("tools", "tissue")]
-    for metric in PLOTTED_METRICS:
-        if any(metric in row for row in rows):
-            plots.append(
-                plot_per_video_metrics(
-                    plots_dir / f"per_video_{metric}.png",
-                    rows,
-                    metric=metric,
-                    threshold=threshold if metric == "average_pts_within_thresh" else None,
-                    title=f"{metric_label(metric)} per video",
-                )
-            )
-    compare = comparison_videos(records, out / "compare", codec) if videos else {}
-
-    lines = ["# Benchmark", ""]
-    for table in [*tables, appendix]:
-        lines += [table.to_markdown(), ""]
-    for path in plots:
-        lines += [f"![{path.stem}]({path.relative_to(out).as_posix()})", ""]
-    for name, info in compare.items():
-        note = "" if info["browser_playable"] else " (mp4v: plays in VLC, not in most browsers)"
-        lines.append(
-            f"- {name}: [{Path(info['path']).name}]"
-            f"({Path(info['path']).relative_to(out).as_posix()}){note}"
-        )
-    (out / "benchmark.md").write_text("\n".join(lines) + "\n", encoding="utf-8")
-    return tables
 
 
 def run_benchmark(args: argparse.Namespace, program: Sequence[str] | None = None) -> int:

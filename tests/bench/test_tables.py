@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 import yaml
 
-from tapkit.bench.__main__ import comparison_videos, launch, parse_args, run_benchmark
+from tapkit.bench.__main__ import parse_args, run_benchmark
 from tapkit.bench.collect import (
     find_runs,
     missing_jobs,
@@ -28,6 +28,8 @@ from tapkit.bench.collect import (
     read_run,
     records_for_jobs,
 )
+from tapkit.bench.launch import launch
+from tapkit.bench.report import comparison_videos
 from tapkit.bench.suite import (
     Case,
     LaunchOptions,
