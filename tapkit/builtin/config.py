@@ -6,10 +6,28 @@ component classes live in their own modules and are imported when a run builds t
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
+from typing import Any
 
 from tapkit.components.base import ComponentConfig
 from tapkit.tools.config import ToolMotionConfig
+
+
+def weight_free_description(config: ComponentConfig, leave_out: tuple[str, ...] = ()) -> dict:
+    """``describe()`` of a weight-free component: its config's fields in order (``name``
+    first) except ``leave_out``, and ``"checkpoint": "none"``.
+
+    What it returns is part of the preprocessing cache key, so a field that cannot change the
+    result (a thread count) belongs in ``leave_out``.
+    """
+    described: dict[str, Any] = {
+        f.name: getattr(config, f.name)
+        for f in dataclasses.fields(config)
+        if f.name not in leave_out
+    }
+    described["checkpoint"] = "none"
+    return described
 
 # Flow supervisors -------------------------------------------------------------------------
 

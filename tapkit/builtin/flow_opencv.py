@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 import torch
 
-from tapkit.builtin.config import DISConfig, FarnebackConfig
+from tapkit.builtin.config import DISConfig, FarnebackConfig, weight_free_description
 from tapkit.components.flow import FlowSupervisor
 from tapkit.errors import ConfigError
 
@@ -124,14 +124,8 @@ class DISFlow(_OpenCVFlow):
         return self._dis.calc(gray_i, gray_j, None)
 
     def describe(self) -> dict[str, Any]:
-        return {
-            "name": self.config.name,
-            "preset": self.config.preset,
-            "finest_scale": self.config.finest_scale,
-            "variational_iterations": self.config.variational_iterations,
-            "use_spatial_propagation": self.config.use_spatial_propagation,
-            "checkpoint": "none",  # weight-free
-        }
+        # The thread count changes the speed, not the flow.
+        return weight_free_description(self.config, leave_out=("threads",))
 
 
 class FarnebackFlow(_OpenCVFlow):
@@ -167,14 +161,4 @@ class FarnebackFlow(_OpenCVFlow):
         )
 
     def describe(self) -> dict[str, Any]:
-        c = self.config
-        return {
-            "name": c.name,
-            "pyr_scale": c.pyr_scale,
-            "levels": c.levels,
-            "winsize": c.winsize,
-            "iterations": c.iterations,
-            "poly_n": c.poly_n,
-            "poly_sigma": c.poly_sigma,
-            "checkpoint": "none",  # weight-free
-        }
+        return weight_free_description(self.config)

@@ -42,7 +42,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from tapkit.builtin.config import ColorMasksConfig
+from tapkit.builtin.config import ColorMasksConfig, weight_free_description
 from tapkit.components.mask import MaskProvider
 from tapkit.types import Clip
 
@@ -176,18 +176,4 @@ class ColorMasks(MaskProvider):
         return temporal_majority(masks, int(self.config.temporal_window))
 
     def describe(self) -> dict[str, Any]:
-        c = self.config
-        return {
-            "name": c.name,
-            "max_saturation": c.max_saturation,
-            "min_value": c.min_value,
-            "max_redness": c.max_redness,
-            "open_radius": c.open_radius,
-            "close_radius": c.close_radius,
-            "min_area_fraction": c.min_area_fraction,
-            "temporal_window": c.temporal_window,
-            "border_connected": c.border_connected,
-            "fill_holes": c.fill_holes,
-            "work_width": c.work_width,
-            "checkpoint": "none",  # weight-free
-        }
+        return weight_free_description(self.config)

@@ -16,7 +16,7 @@ Scores are ``1 - d1/d2`` (one minus the ratio of the nearest to the second-neare
 distance), in [0, 1]: an unambiguous match scores near 1.
 
 Example:
-    >>> from tapkit.builtin.config import SIFTConfig
+    >>> from tapkit.builtin.config import SIFTConfig, weight_free_description
     >>> from tapkit.testing import textured_pair
     >>> a, b, _ = textured_pair(96, 128, shift=(5.0, 3.0))
     >>> m = SIFTMatcher(SIFTConfig())(a, b)
@@ -32,7 +32,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from tapkit.builtin.config import SIFTConfig
+from tapkit.builtin.config import SIFTConfig, weight_free_description
 from tapkit.components.matcher import Matcher
 from tapkit.hashing import array_hash
 from tapkit.types import Matches
@@ -175,15 +175,4 @@ class SIFTMatcher(Matcher):
         return Matches(matched_i, matched_j, score)
 
     def describe(self) -> dict[str, Any]:
-        c = self.config
-        return {
-            "name": c.name,
-            "max_features": c.max_features,
-            "ratio": c.ratio,
-            "mutual": c.mutual,
-            "local_consistency": c.local_consistency,
-            "neighbours": c.neighbours,
-            "consistency_px": c.consistency_px,
-            "contrast_threshold": c.contrast_threshold,
-            "checkpoint": "none",  # weight-free
-        }
+        return weight_free_description(self.config)
