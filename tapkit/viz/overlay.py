@@ -219,6 +219,24 @@ def _fixed(xy: np.ndarray) -> tuple[int, int]:
     return int(round(float(xy[0]) * _ONE)), int(round(float(xy[1]) * _ONE))
 
 
+def _blend_segments(
+    canvas: np.ndarray,
+    starts: np.ndarray,
+    ends: np.ndarray,
+    colours: np.ndarray,
+    thickness: int,
+    points: np.ndarray,
+    opacity: float,
+) -> None:
+    """Draw the segments ``starts[n]`` -> ``ends[n]`` ([N, 2] each) of ``points`` on a copy of
+    ``canvas`` and blend it back in place with ``opacity``."""
+    layer = canvas.copy()
+    for n in points:
+        colour = tuple(int(c) for c in colours[n])
+        cv2.line(layer, _fixed(starts[n]), _fixed(ends[n]), colour, thickness, cv2.LINE_AA, _SHIFT)
+    cv2.addWeighted(layer, opacity, canvas, 1.0 - opacity, 0.0, dst=canvas)
+
+
 def _drawable(xy: np.ndarray, height: int, width: int, margin: float) -> np.ndarray:
     """bool [...]: finite and within ``margin`` px of the frame (far-off points are skipped)."""
     finite = np.isfinite(xy).all(-1)
@@ -295,37 +313,12 @@ def draw_tracks(
         if not ok.any():
             continue
         alpha = 0.85 * (1.0 - (age - 1) / trail)
-        layer = canvas.copy()
-        faint = []
-        for n in np.flatnonzero(ok):
-            if occluded[n, end]:
-                faint.append(n)
-                continue
-            colour = tuple(int(c) for c in colours[n])
-            cv2.line(
-                layer,
-                _fixed(xy[n, start]),
-                _fixed(xy[n, end]),
-                colour,
-                sizes["trail"],
-                cv2.LINE_AA,
-                _SHIFT,
-            )
-        cv2.addWeighted(layer, alpha, canvas, 1.0 - alpha, 0.0, dst=canvas)
-        if faint:
-            layer = canvas.copy()
-            for n in faint:
-                colour = tuple(int(c) for c in colours[n])
-                cv2.line(
-                    layer,
-                    _fixed(xy[n, start]),
-                    _fixed(xy[n, end]),
-                    colour,
-                    sizes["trail"],
-                    cv2.LINE_AA,
-                    _SHIFT,
-                )
-            cv2.addWeighted(layer, 0.35 * alpha, canvas, 1.0 - 0.35 * alpha, 0.0, dst=canvas)
+        drawn = np.flatnonzero(ok)
+        hidden = occluded[drawn, end]
+        segments = (xy[:, start], xy[:, end], colours, sizes["trail"])
+        _blend_segments(canvas, *segments, drawn[~hidden], alpha)
+        if hidden.any():  # segments ending at an occluded position: fainter
+            _blend_segments(canvas, *segments, drawn[hidden], 0.35 * alpha)
 
     # Markers: a dark rim under each so they read on bright, specular tissue too.
     here = _drawable(xy[:, t], height, width, margin)
