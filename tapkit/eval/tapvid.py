@@ -211,6 +211,21 @@ def compute_tapvid_metrics(
     )
 
 
+def _query_rows(
+    target_points: np.ndarray, track: np.ndarray, frame: np.ndarray, dtype: np.dtype
+) -> np.ndarray:
+    """``(t, y, x)`` query rows [M, 3] in ``dtype``: track ``track[m]`` at frame ``frame[m]``
+    of ``target_points`` [N, T, 2] (x, y)."""
+    return np.stack(
+        [
+            frame.astype(dtype),
+            target_points[track, frame, 1].astype(dtype),
+            target_points[track, frame, 0].astype(dtype),
+        ],
+        axis=-1,
+    )
+
+
 def sample_queries_strided(
     target_occluded: np.ndarray,
     target_points: np.ndarray,
@@ -253,14 +268,7 @@ def sample_queries_strided(
     frame_slot, track = np.nonzero(target_occluded[:, query_frames].T == 0)
     frame = query_frames[frame_slot]
     query_dtype = np.result_type(np.float64, target_points.dtype)
-    query_points = np.stack(
-        [
-            frame.astype(query_dtype),
-            target_points[track, frame, 1].astype(query_dtype),
-            target_points[track, frame, 0].astype(query_dtype),
-        ],
-        axis=-1,
-    ).reshape(-1, 3)
+    query_points = _query_rows(target_points, track, frame, query_dtype)
     return {
         "video": frames[np.newaxis, ...],
         "query_points": query_points[np.newaxis, ...],
@@ -314,14 +322,7 @@ def sample_queries_first(
     first_visible = np.argmax(target_occluded == 0, axis=1)
     rows = np.arange(target_points.shape[0])
     query_dtype = np.result_type(np.intp, target_points.dtype)
-    query_points = np.stack(
-        [
-            first_visible.astype(query_dtype),
-            target_points[rows, first_visible, 1].astype(query_dtype),
-            target_points[rows, first_visible, 0].astype(query_dtype),
-        ],
-        axis=-1,
-    )
+    query_points = _query_rows(target_points, rows, first_visible, query_dtype)
     return {
         "video": frames[np.newaxis, ...],
         "query_points": query_points[np.newaxis, ...],
