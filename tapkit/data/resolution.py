@@ -201,7 +201,7 @@ class WorkingResolution:
         )
 
     def resize_clip(self, clip: Clip) -> Clip:
-        """Alias of :meth:`clip_to_work`."""
+        """Alias of :meth:`clip_to_work`, kept only until tapkit.pipeline calls that."""
         return self.clip_to_work(clip)
 
     def clip_to_work(self, clip: Clip) -> Clip:

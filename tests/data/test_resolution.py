@@ -86,7 +86,7 @@ class TestClipResize:
     def test_mask_resize_is_centre_exact(self):
         # Halving a mask whose True block is aligned to 2x2 cells keeps the block exactly.
         clip = _clip()
-        work = WorkingResolution.from_config([32, 24], clip).resize_clip(clip)
+        work = WorkingResolution.from_config([32, 24], clip).clip_to_work(clip)
         expected = np.zeros((24, 32), bool)
         expected[5:15, 10:20] = True
         np.testing.assert_array_equal(work.masks[0], expected)
