@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tapkit.data.files import read_file, stack_images
 from tapkit.errors import DataError
 
 __all__ = [
@@ -243,13 +244,7 @@ def decode_image(path: str | os.PathLike, what: str = "frame") -> np.ndarray:
     import cv2
 
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise DataError(
-            f"cannot read {what} file {path}: {exc.strerror or exc}",
-            hint="check that the file exists and is readable",
-        ) from exc
+    data = read_file(path, what)
     if not data:
         raise DataError(f"{what} file {path} is empty (0 bytes)", hint="re-export the file")
     _check_complete(path, data)
@@ -396,21 +391,14 @@ def read_frame_files(
             hint="check the folder, max_frames and stride",
         )
     notes: set[str] = set()
-    frames: np.ndarray | None = None
-    first_file = files[0]
-    for index, path in enumerate(files):
-        image = to_rgb8(decode_image(path, "frame"), path, notes)
-        if frames is None:
-            frames = np.empty((len(files), *image.shape), dtype=np.uint8)
-        elif image.shape != frames.shape[1:]:
-            raise DataError(
-                f"frames of different sizes in {source or path.parent}: {first_file.name} is "
-                f"{frames.shape[2]}x{frames.shape[1]} but {path.name} is "
-                f"{image.shape[1]}x{image.shape[0]} (width x height)",
-                hint="resize all frames to one size, or remove the odd one",
-            )
-        frames[index] = image
+    frames = stack_images(
+        ((path, to_rgb8(decode_image(path, "frame"), path, notes)) for path in files),
+        len(files),
+        np.uint8,
+        "frames",
+        source or files[0].parent,
+        hint="resize all frames to one size, or remove the odd one",
+    )
     for note in sorted(notes):
-        logger.info("%s: %s", source or first_file.parent, note)
-    assert frames is not None
+        logger.info("%s: %s", source or files[0].parent, note)
     return frames

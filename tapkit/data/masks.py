@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tapkit.data.files import check_frame_size, stack_images
 from tapkit.data.frames import FRAME_SUFFIXES, decode_image, list_frame_files, select_indices
 from tapkit.errors import DataError
 
@@ -160,24 +161,23 @@ def read_masks(
             + (f" (max_frames={max_frames}, stride={stride})" if max_frames or stride != 1 else ""),
             hint="give one mask per frame",
         )
-    masks: np.ndarray | None = None
-    for index, path in enumerate(files):
+
+    def sized(path: Path) -> tuple[Path, np.ndarray]:
         mask = read_mask(path, threshold)
-        if size is not None and (mask.shape[1], mask.shape[0]) != tuple(size):
-            raise DataError(
-                f"mask {path} is {mask.shape[1]}x{mask.shape[0]} but the frames are "
-                f"{size[0]}x{size[1]} (width x height)",
-                hint="give masks at the size of the frames",
-            )
-        if masks is None:
-            masks = np.empty((len(files), *mask.shape), dtype=bool)
-        elif mask.shape != masks.shape[1:]:
-            raise DataError(
-                f"masks of different sizes in {folder}: {files[0].name} is "
-                f"{masks.shape[2]}x{masks.shape[1]} but {path.name} is "
-                f"{mask.shape[1]}x{mask.shape[0]}",
-                hint="give all masks at the size of the frames",
-            )
-        masks[index] = mask
-    assert masks is not None
-    return masks
+        check_frame_size(
+            f"mask {path}",
+            mask.shape[1],
+            mask.shape[0],
+            size,
+            "give masks at the size of the frames",
+        )
+        return path, mask
+
+    return stack_images(
+        (sized(path) for path in files),
+        len(files),
+        bool,
+        "masks",
+        folder,
+        hint="give all masks at the size of the frames",
+    )

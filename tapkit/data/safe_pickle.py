@@ -16,6 +16,7 @@ from typing import Any
 
 import numpy as np
 
+from tapkit.data.files import read_file
 from tapkit.errors import DataError
 
 __all__ = ["ALLOWED_GLOBALS", "RestrictedUnpickler", "safe_load_pickle"]
@@ -115,13 +116,7 @@ def safe_load_pickle(path: str | os.PathLike) -> Any:
             arrays and containers.
     """
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise DataError(
-            f"cannot read annotation file {path}: {exc.strerror or exc}",
-            hint="check the path",
-        ) from exc
+    data = read_file(path, "annotation", hint="check the path")
     try:
         return RestrictedUnpickler(io.BytesIO(data), source=path).load()
     except DataError:

@@ -28,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from tapkit.data.files import check_frame_size
 from tapkit.data.frames import (
     check_frame_numbering,
     list_frame_files,
@@ -198,12 +199,13 @@ def read_surgicalmotion_annotation(
                 f"{source}: 'video' has {video.shape[0]} frames but the sequence has {num_frames}",
                 hint="the annotation belongs to another version of the sequence",
             )
-        if size is not None and (video.shape[2], video.shape[1]) != tuple(size):
-            raise DataError(
-                f"{source}: 'video' is {video.shape[2]}x{video.shape[1]} but the frames are "
-                f"{size[0]}x{size[1]}",
-                hint="the annotation belongs to frames of another size; check the sequence",
-            )
+        check_frame_size(
+            f"{source}: 'video'",
+            video.shape[2],
+            video.shape[1],
+            size,
+            hint="the annotation belongs to frames of another size; check the sequence",
+        )
         if size is None:
             size = (video.shape[2], video.shape[1])
 
