@@ -183,6 +183,24 @@ def synthetic_cases(
     ]
 
 
+def _choose(
+    requested: Sequence[str] | None, available: list[str], missing: str, shown: int | None = None
+) -> list[str]:
+    """The requested names (every available one when none is), all of which must be available.
+
+    Raises:
+        ConfigError: ``<missing> <the unknown names>``, listing the first ``shown`` available.
+    """
+    chosen = [str(name) for name in requested] if requested else available
+    unknown = [name for name in chosen if name not in available]
+    if unknown:
+        raise ConfigError(
+            f"{missing} {', '.join(unknown)}",
+            hint=f"available: {', '.join(available[:shown]) or '(none)'}",
+        )
+    return chosen
+
+
 def surgicalmotion_cases(
     root: str | os.PathLike, sequences: Sequence[str] | None = None
 ) -> list[Case]:
@@ -194,14 +212,7 @@ def surgicalmotion_cases(
     from tapkit.data.surgicalmotion import list_sequences
 
     root = Path(root).expanduser().resolve()
-    available = list_sequences(root)
-    chosen = list(sequences) if sequences else available
-    unknown = [s for s in chosen if s not in available]
-    if unknown:
-        raise ConfigError(
-            f"{root} has no sequence {', '.join(unknown)}",
-            hint=f"available: {', '.join(available) or '(none)'}",
-        )
+    chosen = _choose(sequences, list_sequences(root), f"{root} has no sequence")
     return [
         Case(
             name=seq,
@@ -223,14 +234,7 @@ def tapvid_cases(path: str | os.PathLike, videos: Sequence[str] | None = None) -
     from tapkit.data.tapvid import list_tapvid_videos
 
     path = Path(path).expanduser().resolve()
-    available = list_tapvid_videos(path)
-    chosen = [str(v) for v in videos] if videos else available
-    unknown = [v for v in chosen if v not in available]
-    if unknown:
-        raise ConfigError(
-            f"{path} has no video {', '.join(unknown)}",
-            hint=f"available: {', '.join(available[:30])}",
-        )
+    chosen = _choose(videos, list_tapvid_videos(path), f"{path} has no video", shown=30)
     return [
         Case(
             name=video,
