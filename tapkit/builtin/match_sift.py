@@ -16,7 +16,7 @@ Scores are ``1 - d1/d2`` (one minus the ratio of the nearest to the second-neare
 distance), in [0, 1]: an unambiguous match scores near 1.
 
 Example:
-    >>> from tapkit.builtin.config import SIFTConfig
+    >>> from tapkit.builtin.config import SIFTConfig, weight_free_description
     >>> from tapkit.testing import textured_pair
     >>> a, b, _ = textured_pair(96, 128, shift=(5.0, 3.0))
     >>> m = SIFTMatcher(SIFTConfig())(a, b)
@@ -26,15 +26,15 @@ Example:
 
 from __future__ import annotations
 
-import hashlib
 from collections import OrderedDict
 from typing import Any
 
 import cv2
 import numpy as np
 
-from tapkit.builtin.config import SIFTConfig
+from tapkit.builtin.config import SIFTConfig, weight_free_description
 from tapkit.components.matcher import Matcher
+from tapkit.hashing import array_hash
 from tapkit.types import Matches
 
 #: Consistency passes: the second uses the medians of the first pass's survivors.
@@ -108,15 +108,15 @@ class SIFTMatcher(Matcher):
             nfeatures=int(config.max_features), contrastThreshold=float(config.contrast_threshold)
         )
         self._bf = cv2.BFMatcher(cv2.NORM_L2)
-        self._features: OrderedDict[bytes, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
+        self._features: OrderedDict[str, tuple[np.ndarray, np.ndarray | None]] = OrderedDict()
 
     def _detect(self, image: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Keypoints float32 [M, 2] (x, y) and descriptors float32 [M, 128] (None when there
-        are none) of an RGB frame; cached by the frame's content (a digest of its gray pixels
-        and shape), so the same frame is never detected twice."""
+        are none) of an RGB frame; cached by the frame's content (the
+        :func:`~tapkit.hashing.array_hash` of its gray pixels), so the same frame is never
+        detected twice."""
         gray = _gray(image)
-        key = hashlib.blake2b(gray.tobytes(), digest_size=16,
-                              person=str(gray.shape).encode()[:16]).digest()
+        key = array_hash(gray)
         found = self._features.get(key)
         if found is not None:
             self._features.move_to_end(key)
@@ -175,15 +175,4 @@ class SIFTMatcher(Matcher):
         return Matches(matched_i, matched_j, score)
 
     def describe(self) -> dict[str, Any]:
-        c = self.config
-        return {
-            "name": c.name,
-            "max_features": c.max_features,
-            "ratio": c.ratio,
-            "mutual": c.mutual,
-            "local_consistency": c.local_consistency,
-            "neighbours": c.neighbours,
-            "consistency_px": c.consistency_px,
-            "contrast_threshold": c.contrast_threshold,
-            "checkpoint": "none",  # weight-free
-        }
+        return weight_free_description(self.config)

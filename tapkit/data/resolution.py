@@ -200,10 +200,6 @@ class WorkingResolution:
             labelled=truth.labelled.copy(),
         )
 
-    def resize_clip(self, clip: Clip) -> Clip:
-        """Alias of :meth:`clip_to_work`."""
-        return self.clip_to_work(clip)
-
     def clip_to_work(self, clip: Clip) -> Clip:
         """The clip at the working resolution: frames, masks, queries and truth mapped.
 

@@ -11,8 +11,6 @@ Checkpoints are loaded with ``weights_only=True``.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from pathlib import Path
 from typing import Any
 
@@ -36,9 +34,9 @@ def fingerprint(parts: dict[str, Any]) -> str:
     """A hash of everything a checkpoint's training depends on: the configs in ``parts``
     (dataclasses lose their ``NOT_TRAINED`` fields: logging, checkpoint frequency, resuming,
     inference-only options), the clip's size and content."""
-    plain = {key: trained_fields(value) for key, value in parts.items()}
-    text = json.dumps(plain, sort_keys=True, default=str)
-    return hashlib.sha256(text.encode()).hexdigest()[:16]
+    from tapkit.hashing import digest
+
+    return digest({key: trained_fields(value) for key, value in parts.items()})
 
 
 def clip_content_hash(supervision: Any, clip: Any) -> str:
@@ -46,7 +44,7 @@ def clip_content_hash(supervision: Any, clip: Any) -> str:
     from and training samples) and the hash of the clip's own masks: frames replaced in the
     same folder, at the same size, make another fingerprint, so a checkpoint trained on the old
     frames is refused rather than resumed."""
-    from tapkit.preprocess.cache import array_hash
+    from tapkit.hashing import array_hash
 
     key = (getattr(supervision, "manifest", None) or {}).get("key") or {}
     frames = key.get("frames") or array_hash(np.asarray(clip.frames))

@@ -107,7 +107,7 @@ def run_pipeline(cfg: Any, host: Any, run_dir: Path | None = None,
     log.info("clip %s: %d frames of %dx%d, %d queries (%s)", clip.name, clip.num_frames,
              clip.width, clip.height, len(queries), clip.source)
     resolution = WorkingResolution.from_config(getattr(settings.data, "resolution", None), clip)
-    work_clip = resolution.resize_clip(clip)
+    work_clip = resolution.clip_to_work(clip)
     work_queries = resolution.queries_to_work(queries)
 
     # Build and preprocess.

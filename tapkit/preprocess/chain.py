@@ -1,4 +1,4 @@
-"""Chaining of cycle-consistent adjacent flows into long-range flows (REFERENCE.md 5.4).
+"""Chaining of cycle-consistent adjacent flows into long-range flows (docs/reference.md §5.4).
 
 One *sweep* starts at frame i and walks j = i + s, i + 2s, ... (s = +1 forward, -1 backward)
 up to ``max_interval`` frames away, keeping an accumulated flow F (frame i -> frame j) and a
@@ -17,7 +17,7 @@ validity mask V:
    only pixels where the bilinear sample of the adjacent cycle mask is exactly 1 (all four
    neighbours consistent).
 
-Unlike the reference (REFERENCE.md 7.23), nothing is overwritten: direct flows stay as the
+Unlike the reference (docs/reference.md §7.23), nothing is overwritten: direct flows stay as the
 supervisor gave them, and the chained result is stored separately (:mod:`tapkit.preprocess.cache`).
 The reference saves F everywhere, garbage included; tapkit keeps the direct flow where the chain
 is not valid, and uses F only where V says it is (``replaced``). For pairs with no direct flow
@@ -31,9 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tapkit.data.grid import pixel_grid
 from tapkit.preprocess.config import PreprocessConfig
 from tapkit.preprocess.cycle import appearance_consistent
-from tapkit.preprocess.warp import inside, pixel_grid, sample
+from tapkit.preprocess.warp import inside, sample
 
 # The bilinear sample of a 0/1 mask is 1 only if every neighbour with non-zero weight is 1.
 # cv2.remap weights are multiples of 1/1024, so this tolerance separates "all ones" exactly.
