@@ -24,6 +24,7 @@ log = logging.getLogger(__name__)
 #: Modules of built-in components, registered through the same hooks as any plugin.
 BUILTIN_PLUGINS: tuple[str, ...] = (
     "tapkit.builtin.plugin",
+    "tapkit.engine.plugin",  # the loss terms
 )
 
 #: Environment variable: comma-separated extra plugin modules to load.

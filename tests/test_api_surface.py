@@ -13,6 +13,7 @@ import pytest
 from tapkit import hookspecs
 from tapkit.components.deformation import DeformationModel
 from tapkit.components.flow import FlowSupervisor
+from tapkit.components.loss import LossTerm
 from tapkit.components.mask import MaskProvider
 from tapkit.components.matcher import Matcher
 from tapkit.components.rigidity import RigidityPrior
@@ -37,8 +38,31 @@ METHODS = {
     RigidityPrior: {
         "forward": "(self, x_i: 'torch.Tensor', x_j: 'torch.Tensor', tool: 'torch.Tensor') -> 'torch.Tensor'"
     },
-    Tracker: {"track": "(self, context: 'RunContext', queries: 'Queries') -> 'Tracks'"},
+    Tracker: {"track": "(self, inputs: 'TrackInputs', queries: 'Queries') -> 'Tracks'"},
+    LossTerm: {
+        "__call__": "(self, inputs: 'TermInputs') -> 'torch.Tensor'",
+        "sampling": "(self) -> 'Sampling'",
+        "weight": "(self, step: 'int', total_steps: 'int') -> 'float'",
+        "applies": "(self, inputs: 'TermInputs') -> 'bool'",
+        "enabled": "(self) -> 'bool'",
+    },
 }
+
+
+def test_tracker_and_loss_term_class_contracts():
+    """What the run reads off a tracker class and a loss term class besides their methods."""
+    import dataclasses
+
+    from tapkit.components.loss import Sampling, TermInputs
+    from tapkit.components.tracker import TrackInputs
+
+    assert Tracker.uses == () and Tracker.needs_supervision is False
+    assert LossTerm.needs_masks is False
+    assert [f.name for f in dataclasses.fields(TrackInputs)] == [
+        "clip", "components", "settings", "run_dir", "supervision", "stage", "runtime"]
+    assert [f.name for f in dataclasses.fields(TermInputs)] == [
+        "batch", "outputs", "model", "rigidity", "render", "drop_max"]
+    assert [f.name for f in dataclasses.fields(Sampling)] == ["match_fraction", "tool_field"]
 
 
 def test_hook_signatures():

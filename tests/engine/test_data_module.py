@@ -11,7 +11,7 @@ import pytest
 import torch
 from conftest import FakeSupervision, fake_frames
 
-from tapkit.engine.config import Ramp, TrainConfig
+from tapkit.engine.config import TrainConfig
 from tapkit.engine.sampling import PairSampler, PairStream
 from tapkit.engine.schedule import lr_decay_period, max_interval, pair_probabilities, pair_weight
 
@@ -60,7 +60,12 @@ class TestSchedule:
 
 
 def _sampler(supervision, train, loss, **kwargs):
-    return PairSampler(supervision, fake_frames(supervision), train, loss, **kwargs)
+    return PairSampler(supervision, fake_frames(supervision), train, loss.sampling, **kwargs)
+
+
+def _flow_only(loss):
+    """``loss`` without match points (a long-term match_fraction of 0)."""
+    return loss.replace(long_term={"match_fraction": 0.0})
 
 
 class TestPairSampler:
@@ -101,8 +106,7 @@ class TestPairSampler:
         assert adjacent == pytest.approx(expected, abs=0.06)
 
     def test_flow_targets_and_validity(self, fake_supervision, test_train, test_loss):
-        sampler = _sampler(fake_supervision, test_train, dataclasses.replace(test_loss,
-                                                                             match_fraction=0))
+        sampler = _sampler(fake_supervision, test_train, _flow_only(test_loss))
         for index in range(10):
             batch = sampler.sample(index)
             d = (batch.frames_j - batch.frames_i).float()[:, None]
@@ -131,19 +135,19 @@ class TestPairSampler:
         # ablation row) every point is a flow point.
         supervision = FakeSupervision(num_frames=3, match_counts={(0, 1): 40, (1, 0): 3})
         train = dataclasses.replace(test_train, start_interval=1, interval_growth=0.0)
-        off = dataclasses.replace(test_loss, long_term=Ramp(0.0, 0.0, 0.0))
+        off = test_loss.replace(long_term={"value": 0.0})
         sampler = _sampler(supervision, train, off)
         assert sampler.num_match_points == 0
         assert not any(sampler.sample(i).is_match.any() for i in range(10))
         assert _sampler(supervision, train, test_loss).num_match_points == round(
-            train.points_per_pair * test_loss.match_fraction)
+            train.points_per_pair * test_loss.sampling.match_fraction)
 
     def test_match_split_counts(self, test_train, test_loss):
         # Pairs (0,1)/(1,0) only: 40 matches one way, 3 the other, none for the rest.
         supervision = FakeSupervision(num_frames=3, match_counts={(0, 1): 40, (1, 0): 3})
         train = dataclasses.replace(test_train, start_interval=1, interval_growth=0.0)
         sampler = _sampler(supervision, train, test_loss)
-        need = round(train.points_per_pair * test_loss.match_fraction)
+        need = round(train.points_per_pair * test_loss.sampling.match_fraction)
         seen = set()
         for index in range(30):
             batch = sampler.sample(index)
@@ -207,20 +211,19 @@ class TestPairSampler:
         # Columns with few valid correspondences (the invalid band) are favoured.
         supervision = FakeSupervision(num_frames=6, invalid_columns=8, occluded_columns=0)
         train = dataclasses.replace(_draw_config(), points_per_pair=64)
-        sampler = _sampler(supervision, train, dataclasses.replace(test_loss, match_fraction=0))
+        sampler = _sampler(supervision, train, _flow_only(test_loss))
         xs = torch.cat([sampler.sample(k).xy_i[..., 0].flatten() for k in range(20)])
         band = (xs >= supervision.width - 8).float().mean().item()
         assert band > 8 / supervision.width * 1.3
         flat = _sampler(supervision, dataclasses.replace(train, count_map_sampling=False),
-                        dataclasses.replace(test_loss, match_fraction=0))
+                        _flow_only(test_loss))
         xs = torch.cat([flat.sample(k).xy_i[..., 0].flatten() for k in range(20)])
         assert (xs >= supervision.width - 8).float().mean().item() == pytest.approx(
             8 / supervision.width, abs=0.05)
 
     def test_tool_point_share_and_mask_values(self, fake_supervision, test_train, test_loss):
         train = dataclasses.replace(test_train, tool_point_share=0.5)
-        sampler = _sampler(fake_supervision, train, dataclasses.replace(test_loss,
-                                                                        match_fraction=0))
+        sampler = _sampler(fake_supervision, train, _flow_only(test_loss))
         batch = sampler.sample(0)
         assert batch.tool_i.mean() >= 0.5
         masks = torch.from_numpy(fake_supervision.masks)
@@ -276,7 +279,7 @@ def test_sampling_is_cheap(fake_supervision, test_train, test_loss):
 def test_tool_flow_max_interval(fake_supervision, test_train, test_loss):
     train = dataclasses.replace(test_train, tool_point_share=0.5, tool_flow_max_interval=1,
                                 start_interval=5)
-    sampler = _sampler(fake_supervision, train, dataclasses.replace(test_loss, match_fraction=0))
+    sampler = _sampler(fake_supervision, train, _flow_only(test_loss))
     seen_long_tool = False
     for index in range(10):
         batch = sampler.sample(index)

@@ -12,9 +12,9 @@ import hashlib
 import numpy as np
 import pytest
 import torch
-from conftest import TINY_REALNVP, FakeSupervision, fake_frames
+from conftest import TINY_REALNVP, FakeSupervision, Loss, fake_frames
 
-from tapkit.engine.config import LossConfig, Ramp, RenderConfig, TrainConfig
+from tapkit.engine.config import RenderConfig, TrainConfig
 from tapkit.engine.forward import forward_pairs
 from tapkit.engine.module import TTOModule
 from tapkit.engine.sampling import PairSampler, batch_generator
@@ -29,17 +29,19 @@ def surgmotion_step(host):
     train = TrainConfig(steps=300, pairs_per_step=4, points_per_pair=32, start_interval=4,
                         interval_growth=0.2, seed=0, tool_point_share=0.25,
                         match_pair_share=0.25, tool_match_share=0.5)
-    loss = LossConfig(match_fraction=0.25, long_term=Ramp(0.3, 0, 0), mask=Ramp(100, 0.02, 0.1),
-                      rigidity=Ramp(100, 0.02, 0.1), layers=Ramp(1, 0.02, 0.1),
-                      layered_correspondence=True)
-    render = RenderConfig(samples_per_ray=8)
+    loss = Loss({"long_term": {"value": 0.3, "start": 0, "end": 0, "match_fraction": 0.25},
+                 "mask": {"value": 100, "start": 0.02, "end": 0.1},
+                 "rigidity": {"value": 100, "start": 0.02, "end": 0.1},
+                 "layers": {"value": 1, "start": 0.02, "end": 0.1}})
+    render = RenderConfig(samples_per_ray=8, layered_correspondence=True)
     torch.manual_seed(0)
     model = host.registry.build("deformation", TINY_REALNVP, num_frames=supervision.num_frames)
     rigidity = host.registry.build("rigidity", {"name": "kmeans_arap"})
-    module = TTOModule(model, rigidity, train, loss, render)
+    module = TTOModule(model, rigidity, loss.terms, train, render)
 
     def step(index: int, sampler: PairSampler | None = None):
-        sampler = sampler or PairSampler(supervision, fake_frames(supervision), train, loss)
+        sampler = sampler or PairSampler(supervision, fake_frames(supervision), train,
+                                         loss.sampling)
         module.zero_grad()
         pairs = sampler.sample(index)
         layer, split = module._layers(pairs)

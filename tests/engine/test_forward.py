@@ -263,14 +263,12 @@ class TestTopSampleCorrespondence:
         assert (chosen[0, :2] <= 1.0).all() and (chosen[0, 2:] >= 1.0).all()
 
     def test_a_training_step_with_every_loss_runs_and_is_finite(self, test_train, test_loss):
-        from dataclasses import replace
-
         from tapkit.engine.module import TTOModule
 
         model = tiny_model()
         render = RenderConfig(samples_per_ray=8, correspondence_samples=3)
-        loss = replace(test_loss, scene_flow=20.0, scene_flow_points=4)
-        module = TTOModule(model, None, test_train, loss, render)
+        loss = test_loss.replace(scene_flow={"value": 20.0, "points": 4})
+        module = TTOModule(model, None, loss.terms, test_train, render)
         batch = make_batch()
         out = forward_pairs(model, batch, render, stratified=True)
         terms = module.losses(batch, out, module.weights(test_train.steps))

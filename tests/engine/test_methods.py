@@ -48,12 +48,13 @@ def test_surgmotion_with_command_line_choices(composer):
     # (docs/methods.md "Tool supervision"); long-term is in pixels at the paper's 0.3.
     assert _weights(cfg) == (100.0, 100.0, 0.3)
     # tapkit's defaults, not the released code's.
-    assert cfg.loss.mask_loss == "distance" and cfg.loss.flow_validity == "and"
+    assert cfg.loss.mask.form == "distance" and cfg.loss.flow.validity == "and"
+    assert cfg.loss.flow_grad.validity == "and"
     assert cfg.rigidity.differentiable is True and cfg.rigidity.form == "distance"
     # The tool terms are on well before the reference's 20 % of the run.
     assert cfg.loss.mask.end <= 0.1 and cfg.loss.rigidity.end <= 0.1
     # Tool and tissue depth layers, in training and at inference.
-    assert cfg.loss.layers.value > 0 and cfg.loss.layered_correspondence is True
+    assert cfg.loss.layers.value > 0 and cfg.render.layered_correspondence is True
     assert cfg.tracker.layered_lift is True and cfg.tracker.mask_occlusion == "tissue"
     # Other overrides win over the method too.
     cfg = composer(["+method=surgmotion", *WEIGHT_FREE, "loss.mask.value=3", "rigidity=none"])
@@ -69,17 +70,20 @@ def test_surgmotion_paper_components(composer):
     assert (cfg.flow.name, cfg.matcher.name, cfg.mask.name) == ("raft", "loftr", "sam")
 
 
-def test_presets(composer):
+def test_presets(composer, host):
+    def deformation(cfg):  # the widths the run builds with: the preset's `size` fills them
+        return host.registry.config_of("deformation", cfg.deformation, size=cfg.get("size"))
+
     paper = composer(["+method=surgmotion", *WEIGHT_FREE, "preset=paper"])
     assert (paper.train.steps, paper.train.pairs_per_step, paper.train.points_per_pair) == (
         100_000, 8, 256)
     assert paper.render.samples_per_ray == 32 and paper.train.interval_growth == 0.0005
-    assert paper.deformation.coupling_hidden == 256 and paper.deformation.field_hidden == 512
-    assert paper.deformation.affine_layers == 2  # the intended design; reference: 8
+    assert deformation(paper).coupling_hidden == 256 and deformation(paper).field_hidden == 512
+    assert deformation(paper).affine_layers == 2  # the intended design; reference: 8
     fast = composer(["+method=surgmotion", *WEIGHT_FREE])  # the default preset
-    assert fast.train.steps < 5000 and fast.deformation.coupling_hidden <= 128
+    assert fast.train.steps < 5000 and deformation(fast).coupling_hidden <= 128
     test = composer(["+method=surgmotion", *WEIGHT_FREE, "preset=test"])
-    assert test.train.steps <= 30 and test.deformation.coupling_hidden <= 32
+    assert test.train.steps <= 30 and deformation(test).coupling_hidden <= 32
     assert test.train.seed == test.seed  # the run seed drives training
     for cfg in (paper, fast, test):
         OmegaConf.to_container(cfg, resolve=True)
@@ -87,8 +91,8 @@ def test_presets(composer):
 
 def test_reference_experiment_sets_every_reproduction_knob(composer):
     cfg = composer(["+method=surgmotion", *WEIGHT_FREE, "+experiment=reference"])
-    assert cfg.loss.flow_validity == "or"
-    assert cfg.loss.mask_loss == "reference"
+    assert cfg.loss.flow.validity == "or" and cfg.loss.flow_grad.validity == "or"
+    assert cfg.loss.mask.form == "reference"
     assert cfg.rigidity.differentiable is False and cfg.rigidity.form == "reference"
     assert cfg.deformation.affine_layers == 8
     assert cfg.loss.drop_max is True
@@ -99,13 +103,13 @@ def test_reference_experiment_sets_every_reproduction_knob(composer):
     assert cfg.train.tool_flow_max_interval is None
     assert cfg.train.tool_match_share == 0.0 and cfg.train.match_pair_share == 0.0
     assert cfg.tracker.mask_occlusion == "off"
-    assert cfg.loss.layers.value == 0.0 and cfg.loss.layered_correspondence is False
+    assert cfg.loss.layers.value == 0.0 and cfg.render.layered_correspondence is False
     assert cfg.tracker.layered_lift is False
     assert cfg.render.alpha_uses_interval is False and cfg.render.renormalize is False
     # Still command-line choices win.
     cfg = composer(["+method=surgmotion", *WEIGHT_FREE, "+experiment=reference",
-                    "loss.flow_validity=and"])
-    assert cfg.loss.flow_validity == "and"
+                    "loss.flow.validity=and"])
+    assert cfg.loss.flow.validity == "and"
 
 
 def test_ablation_grid_is_six_distinct_runs(composer):

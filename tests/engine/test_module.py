@@ -9,13 +9,14 @@ import math
 import lightning as L
 import pytest
 import torch
-from conftest import FakeSupervision, fake_frames
+from conftest import FakeSupervision, Loss, fake_frames
 
-from tapkit.engine.config import LossConfig, Ramp, RenderConfig, TrainConfig
+from tapkit.engine.config import RenderConfig, TrainConfig
 from tapkit.engine.data import PairDataModule
 from tapkit.engine.forward import forward_pairs
 from tapkit.engine.module import TrainingDiverged, TTOModule
 from tapkit.engine.sampling import PairSampler
+from tapkit.errors import ConfigError
 from tapkit.models.config import KMeansARAPConfig, RealNVPConfig
 from tapkit.models.realnvp import RealNVPDeformation
 from tapkit.models.rigidity import KMeansARAP
@@ -27,11 +28,12 @@ TINY = RealNVPConfig(
 RENDER = RenderConfig(samples_per_ray=8)
 
 
-def _module(train: TrainConfig, loss: LossConfig, rigidity: bool = False) -> TTOModule:
+def _module(train: TrainConfig, loss: Loss, rigidity: bool = False,
+            render: RenderConfig = RENDER) -> TTOModule:
     torch.manual_seed(0)
     model = RealNVPDeformation(TINY, num_frames=6)
     prior = KMeansARAP(KMeansARAPConfig()) if rigidity else None
-    return TTOModule(model, prior, train, loss, RENDER)
+    return TTOModule(model, prior, loss.terms, train, render)
 
 
 def _fit(module: TTOModule, sampler: PairSampler) -> L.Trainer:
@@ -62,11 +64,11 @@ def supervision() -> FakeSupervision:
 def test_training_lowers_the_flow_loss(test_train, test_loss):
     supervision = FakeSupervision(velocity=(3.0, 2.0), match_counts={(0, 2): 30})
     # Flow-driven terms only, so 80 steps at high learning rates show the trend clearly.
-    loss = dataclasses.replace(test_loss, photometric=Ramp(0.0), distortion=Ramp(0.0),
-                               flow_grad=Ramp(0.0))
+    loss = test_loss.replace(photometric={"value": 0.0}, distortion={"value": 0.0},
+                             flow_grad={"value": 0.0})
     train = dataclasses.replace(test_train, steps=80, lr_code=1e-2, lr_deform=3e-3,
                                 lr_field=1e-3)
-    sampler = PairSampler(supervision, fake_frames(supervision), train, loss)
+    sampler = PairSampler(supervision, fake_frames(supervision), train, loss.sampling)
     module = _module(train, loss)
     before = _flow_loss(module, sampler)
     trainer = _fit(module, sampler)
@@ -76,11 +78,13 @@ def test_training_lowers_the_flow_loss(test_train, test_loss):
 
 
 def test_surgmotion_terms_are_computed_when_weighted(supervision, test_train, test_loss):
-    loss = dataclasses.replace(
-        test_loss, mask=Ramp(1.0, 0.0, 0.0), rigidity=Ramp(1.0, 0.0, 0.0),
-        long_term=Ramp(0.3, 0.0, 0.0), layers=Ramp(1.0, 0.0, 0.0), mask_loss="distance",
+    loss = test_loss.replace(
+        mask={"value": 1.0, "start": 0.0, "end": 0.0, "form": "distance"},
+        rigidity={"value": 1.0, "start": 0.0, "end": 0.0},
+        long_term={"value": 0.3, "start": 0.0, "end": 0.0},
+        layers={"value": 1.0, "start": 0.0, "end": 0.0},
     )
-    sampler = PairSampler(supervision, fake_frames(supervision), test_train, loss)
+    sampler = PairSampler(supervision, fake_frames(supervision), test_train, loss.sampling)
     module = _module(test_train, loss, rigidity=True)
     batch = sampler.sample(0)
     out = forward_pairs(module.model, batch, RENDER, stratified=True)
@@ -103,27 +107,32 @@ def test_surgmotion_terms_are_computed_when_weighted(supervision, test_train, te
 def test_layered_correspondence_labels_points_by_the_masks(supervision, test_train, test_loss):
     # With masks, tool points (frame i's mask > 0.5) are layer 1 and the others -1; without
     # the switch, or without masks, there is no restriction.
-    loss = dataclasses.replace(test_loss, layered_correspondence=True, layer_split=0.8)
-    sampler = PairSampler(supervision, fake_frames(supervision), test_train, loss)
+    render = dataclasses.replace(RENDER, layered_correspondence=True, layer_split=0.8)
+    sampler = PairSampler(supervision, fake_frames(supervision), test_train,
+                          test_loss.sampling)
     batch = sampler.sample(0)
     assert batch.tool_field_j is not None and (batch.tool_i > 0.5).any()
-    layer, split = _module(test_train, loss)._layers(batch)
+    layer, split = _module(test_train, test_loss, render=render)._layers(batch)
     assert split == 0.8
     assert torch.equal(layer, torch.where(batch.tool_i > 0.5, 1, -1))
     assert _module(test_train, test_loss)._layers(batch) == (None, None)
     no_masks = dataclasses.replace(batch, tool_field_j=None)
-    assert _module(test_train, loss)._layers(no_masks) == (None, None)
+    assert _module(test_train, test_loss, render=render)._layers(no_masks) == (None, None)
 
 
 def test_weights_follow_fractions_of_the_run(test_train):
-    loss = LossConfig(mask=Ramp(1.0, 0.2, 0.2), distortion=Ramp(10.0, 0.4, 0.6))
+    loss = Loss({"mask": {"value": 1.0, "start": 0.2, "end": 0.2},
+                 "distortion": {"value": 10.0, "start": 0.4, "end": 0.6}})
     train = dataclasses.replace(test_train, steps=1000)
     module = _module(train, loss, rigidity=False)
     assert module.weights(200)["mask"] == 0.0
     assert module.weights(201)["mask"] == 1.0
     assert module.weights(500)["distortion"] == pytest.approx(5.0)
     assert module.weights(0)["flow_grad"] == 0.0
-    assert module.weights(999)["rigidity"] == 0.0  # no prior: no rigidity term
+    # Terms whose weight is 0 throughout (rigidity, long_term ... by default) are dropped.
+    assert "rigidity" not in module.weights(999)
+    assert set(module.weights(0)) == {"flow", "flow_grad", "photometric", "depth_range",
+                                      "distortion", "scene_flow", "mask"}
 
 
 def test_optimizer_groups_and_step_lr(test_train, test_loss):
@@ -150,14 +159,15 @@ class _PoisonedModule(TTOModule):
         return terms
 
 
-def _poisoned(train: TrainConfig, loss: LossConfig) -> _PoisonedModule:
+def _poisoned(train: TrainConfig, loss: Loss) -> _PoisonedModule:
     torch.manual_seed(0)
-    return _PoisonedModule(RealNVPDeformation(TINY, num_frames=6), None, train, loss, RENDER)
+    return _PoisonedModule(RealNVPDeformation(TINY, num_frames=6), None, loss.terms, train,
+                           RENDER)
 
 
 def test_nan_guard_skips_the_step(supervision, test_train, test_loss):
     train = dataclasses.replace(test_train, steps=6)
-    sampler = PairSampler(supervision, fake_frames(supervision), train, test_loss)
+    sampler = PairSampler(supervision, fake_frames(supervision), train, test_loss.sampling)
     module = _poisoned(train, test_loss)
     trainer = _fit(module, sampler)
     assert module.nan_skipped == 1
@@ -167,7 +177,7 @@ def test_nan_guard_skips_the_step(supervision, test_train, test_loss):
 
 def test_nan_policy_stop_raises(supervision, test_train, test_loss):
     train = dataclasses.replace(test_train, steps=6, nan_policy="stop")
-    sampler = PairSampler(supervision, fake_frames(supervision), train, test_loss)
+    sampler = PairSampler(supervision, fake_frames(supervision), train, test_loss.sampling)
     with pytest.raises(TrainingDiverged, match="not finite at step 3.*flow"):
         _fit(_poisoned(train, test_loss), sampler)
 
@@ -175,5 +185,5 @@ def test_nan_policy_stop_raises(supervision, test_train, test_loss):
 def test_bad_switches_are_config_errors(test_train, test_loss):
     with pytest.raises(ValueError, match="nan_policy"):
         _module(dataclasses.replace(test_train, nan_policy="pdb"), test_loss)
-    with pytest.raises(ValueError, match="mask_loss"):
-        _module(test_train, dataclasses.replace(test_loss, mask_loss="blur"))
+    with pytest.raises(ConfigError, match="form='blur' is not allowed"):
+        _module(test_train, test_loss.replace(mask={"form": "blur"}))

@@ -20,11 +20,11 @@ import warnings
 
 import pytest
 import torch
-from conftest import FakeSupervision, fake_frames
+from conftest import FakeSupervision, Loss, fake_frames
 from torch.overrides import TorchFunctionMode
 
 from tapkit.engine.batch import PairBatch
-from tapkit.engine.config import LossConfig, Ramp, RenderConfig, TrainConfig
+from tapkit.engine.config import RenderConfig, TrainConfig
 from tapkit.engine.module import TTOModule
 from tapkit.engine.sampling import PairSampler
 from tapkit.models.config import KMeansARAPConfig, RealNVPConfig
@@ -44,7 +44,7 @@ _READS = {
 
 #: Every loss term on from the first step (a Ramp starting at 0 is 0 at step 0, so the step
 #: runs as step 1), masks and matches on, the mask loss in both of its forms.
-_ON = Ramp(1.0, 0.0, 0.0)
+_ON = {"value": 1.0, "start": 0.0, "end": 0.0}
 _STEP = 1
 
 
@@ -101,12 +101,13 @@ def _step_inputs(mask_loss: str, device: str) -> tuple[TTOModule, tuple[int, Pai
     supervision = FakeSupervision(match_counts={(0, 2): 30, (2, 0): 30, (1, 3): 10})
     train = TrainConfig(steps=20, pairs_per_step=4, points_per_pair=32, start_interval=2,
                         log_every=1, seed=7)
-    loss = LossConfig(
-        flow_grad=_ON, photometric=_ON, distortion=_ON, sphere=1.0, mask=_ON, rigidity=_ON,
-        long_term=_ON, layers=_ON, match_fraction=0.25, mask_loss=mask_loss,
-        layered_correspondence=True, scene_flow_points=8,
-    )
-    sampler = PairSampler(supervision, fake_frames(supervision), train, loss)
+    loss = Loss({
+        "flow_grad": _ON, "photometric": _ON, "distortion": _ON, "sphere": {"value": 1.0},
+        "mask": {**_ON, "form": mask_loss}, "rigidity": _ON,
+        "long_term": {**_ON, "match_fraction": 0.25}, "layers": _ON,
+        "scene_flow": {"points": 8},
+    })
+    sampler = PairSampler(supervision, fake_frames(supervision), train, loss.sampling)
     batch = sampler.sample(0)
     assert batch.tool_field_j is not None and bool(batch.is_match.any())
     torch.manual_seed(0)
@@ -115,10 +116,14 @@ def _step_inputs(mask_loss: str, device: str) -> tuple[TTOModule, tuple[int, Pai
                       code_hidden=32, affine_hidden=32, field_hidden=32, field_layers=2),
         num_frames=supervision.num_frames,
     )
-    render = RenderConfig(samples_per_ray=8, correspondence_samples=4)
-    module = TTOModule(model, KMeansARAP(KMeansARAPConfig()), train, loss, render).to(device)
+    render = RenderConfig(samples_per_ray=8, correspondence_samples=4,
+                          layered_correspondence=True)
+    module = TTOModule(model, KMeansARAP(KMeansARAPConfig()), loss.terms, train, render,
+                       ).to(device)
     weights = module.weights(_STEP)
-    assert all(weights.values()), weights  # every term is computed in the step
+    # Every built-in term is computed in the step.
+    assert set(weights) == {term.name for term in loss.terms}, weights
+    assert all(weights.values()), weights
     return module, (0, batch.to(device))
 
 

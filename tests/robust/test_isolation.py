@@ -12,7 +12,6 @@ import textwrap
 
 import numpy as np
 import pytest
-from omegaconf import OmegaConf
 
 from tapkit import plugins
 from tapkit.data.truth import scorable, truth_from_arrays
@@ -137,7 +136,7 @@ def test_non_finite_tracks_are_an_error_naming_the_step_and_a_hint(bad):
 
 PATCH_INFINITE = """
 import numpy as np
-import tapkit.engine.tracker as tracker
+import tapkit.trackers.tto as tracker
 original = tracker.TTOTracker._infer
 def _infer(self, *args, **kwargs):
     xy, score = original(self, *args, **kwargs)
@@ -189,8 +188,9 @@ def test_the_run_scores_inconsistent_truth_as_excluded_not_as_hidden():
     """The pipeline's score equals the official metric on the valid entries alone."""
     from types import SimpleNamespace
 
+    from tapkit.config import EvalConfig
     from tapkit.eval import score_tracks
-    from tapkit.pipeline import _score
+    from tapkit.pipeline.stages import score
     from tapkit.types import Tracks
 
     rng = np.random.default_rng(0)
@@ -202,10 +202,10 @@ def test_the_run_scores_inconsistent_truth_as_excluded_not_as_hidden():
     occluded[2, 5] = False
     truth = _truth(truth_xy, occluded)
     clip = SimpleNamespace(truth=truth, width=96, height=96, name="clip")
-    cfg = OmegaConf.create({"eval": {"protocol": "tapvid_first", "oob_rule": "fixed",
-                                     "temporal_coherence": False}, "data": {"kind": "demo"}})
+    eval_config = EvalConfig(protocol="tapvid_first", oob_rule="fixed",
+                             temporal_coherence=False)
     predicted = Tracks(xy + 0.5, occluded.copy())
-    scores = _score(clip, predicted, cfg)
+    scores = score(clip, predicted, eval_config, SimpleNamespace(kind="demo"))
     valid = np.ones((6, 8), bool)
     valid[2, 5] = False
     official = score_tracks(xy + 0.5, occluded, np.nan_to_num(truth_xy), occluded,

@@ -40,10 +40,14 @@ BAD = [
     ("train.num_workers=-1", ">= 0"), ("train.seed=-1", "[0, 4294967295]"),
     ("train.grad_clip=-1", ">= 0"), ("train.resume_from=/no/such/ckpt", "no checkpoint"),
     ("seed=-5", "[0, 4294967295]"),
-    ("loss.flow=-1", ">= 0"), ("loss.mask.value=-2", ">= 0"), ("loss.rigidity.start=-0.1", ">= 0"),
-    ("loss.flow_validity=maybe", "and, or"), ("loss.mask_loss=l2", "distance, reference"),
-    ("loss.scene_flow_points=0", ">= 1"), ("loss.match_fraction=2", "[0, 1]"),
+    ("loss.flow.value=-1", ">= 0"), ("loss.mask.value=-2", ">= 0"),
+    ("loss.rigidity.start=-0.1", ">= 0"),
+    ("loss.flow.validity=maybe", "and, or"), ("loss.flow_grad.validity=maybe", "and, or"),
+    ("loss.mask.form=l2", "distance, reference"), ("loss.mask.tissue_weight=-1", ">= 0"),
+    ("loss.mask.margin=-1", ">= 0"), ("loss.layers.margin=-1", ">= 0"),
+    ("loss.scene_flow.points=0", ">= 1"), ("loss.long_term.match_fraction=2", "[0, 1]"),
     ("render.samples_per_ray=0", ">= 1"), ("render.max_depth=-1", "greater than"),
+    ("render.layer_split=nan", "NaN"),
     ("render.occlusion_epsilon=0", "> 0"),
     ("rigidity.form=whatever", "distance, reference"), ("rigidity.clusters=0", ">= 1"),
     ("deformation.num_couplings=0", ">= 1"), ("deformation.coupling_order=abc", "x, y and z"),
@@ -94,11 +98,15 @@ def test_unknown_keys_list_the_valid_ones(check):
         check("+flow.bogus=1")
     with pytest.raises(ConfigError, match="precision"):
         check("+trainer.bogus=1")
+    with pytest.raises(ConfigError, match="options are: .*form"):
+        check("+loss.mask.bogus=1")
 
 
 def test_every_registered_component_default_passes_and_is_checked(host):
     for spec in host.registry.specs():
-        validate_object(spec.config(), spec.kind)
+        config = spec.config()
+        # Size fields left null are filled from the run's size (paper by default) at build.
+        validate_object(config.sized() if hasattr(config, "sized") else config, spec.kind)
 
 
 def test_a_plugin_config_is_validated_by_its_own_hook(host):

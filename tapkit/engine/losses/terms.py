@@ -149,7 +149,7 @@ def builtin_terms(**nodes: dict) -> list[LossTerm]:
     Raises:
         ConfigError: an unknown term or option, or a bad value.
     """
-    from tapkit.builtin.plugin import tapkit_register_components
+    from tapkit.engine.plugin import tapkit_register_components
     from tapkit.errors import ConfigError
     from tapkit.registry import Registry
 
