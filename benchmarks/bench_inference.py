@@ -83,7 +83,9 @@ def preset_configs(name: str):
         known = {f.name for f in fields(cls)}
         return cls(**{k: v for k, v in (values or {}).items() if k in known})
 
-    return build(RealNVPConfig, node.get("deformation")), build(RenderConfig, node.get("render"))
+    # The widths the preset's `size` gives (the fields its deformation node leaves null).
+    deformation = build(RealNVPConfig, node.get("deformation")).sized(node.get("size"))
+    return deformation, build(RenderConfig, node.get("render"))
 
 
 # MAC counts -----------------------------------------------------------------------------------

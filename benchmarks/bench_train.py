@@ -38,7 +38,7 @@ from __future__ import annotations
 import contextlib
 import json
 import sys
-from dataclasses import fields, replace
+from dataclasses import fields
 from pathlib import Path
 from typing import Any
 
@@ -63,13 +63,15 @@ REFERENCE_STEP_S = 24.0
 
 
 def preset_configs(name: str):
-    """(RealNVPConfig, RenderConfig, TrainConfig, LossConfig) of a preset: the schema
-    defaults with the preset's nodes over them (interpolations such as ``${seed}`` skipped).
+    """(RealNVPConfig, RenderConfig, TrainConfig, loss nodes) of a preset: the schema
+    defaults with the preset's nodes over them (interpolations such as ``${seed}`` skipped),
+    the deformation's widths from the preset's ``size``; the loss nodes are the preset's
+    ``loss.<term>`` nodes (for :func:`tapkit.engine.losses.terms.builtin_terms`).
     ``<preset>:affine8`` is the preset with the reference's accidental 8-layer affine MLP
     (REFERENCE.md 7.13), i.e. the reference's exact architecture and outputs."""
     import yaml
 
-    from tapkit.engine.config import LossConfig, Ramp, RenderConfig, TrainConfig
+    from tapkit.engine.config import RenderConfig, TrainConfig
     from tapkit.models.config import RealNVPConfig
 
     name, _, variant = name.partition(":")
@@ -79,16 +81,19 @@ def preset_configs(name: str):
     if variant == "affine8":
         node.setdefault("deformation", {})["affine_layers"] = 8
 
+    def plain(values):
+        return {k: v for k, v in (values or {}).items()
+                if not (isinstance(v, str) and "${" in v)}
+
     def build(cls, values):
         known = {f.name for f in fields(cls)}
-        plain = {k: v for k, v in (values or {}).items()
-                 if k in known and not (isinstance(v, str) and "${" in v)}
-        if cls is LossConfig:
-            plain = {k: Ramp(**v) if isinstance(v, dict) else v for k, v in plain.items()}
-        return cls(**plain)
+        return cls(**{k: v for k, v in plain(values).items() if k in known})
 
-    return (build(RealNVPConfig, node.get("deformation")), build(RenderConfig, node.get("render")),
-            build(TrainConfig, node.get("train")), build(LossConfig, node.get("loss")))
+    deformation = build(RealNVPConfig, node.get("deformation")).sized(node.get("size"))
+    loss = {term: plain(values) for term, values in (node.get("loss") or {}).items()
+            if isinstance(values, dict)}  # loss.drop_max is not a term
+    return (deformation, build(RenderConfig, node.get("render")),
+            build(TrainConfig, node.get("train")), loss)
 
 
 def random_batch(pairs: int, points: int, match_fraction: float, device: str, seed: int = 0):
@@ -143,21 +148,26 @@ def make_step(preset: str, device: str, precision: str):
     """(step function, module, batch, total loss function) at a preset's sizes."""
     import torch
 
-    from tapkit.engine.config import Ramp
+    from tapkit.components.loss import combined_sampling
     from tapkit.engine.forward import forward_pairs
+    from tapkit.engine.losses.terms import builtin_terms
     from tapkit.engine.module import TTOModule
     from tapkit.models.config import KMeansARAPConfig
     from tapkit.models.realnvp import RealNVPDeformation
     from tapkit.models.rigidity import KMeansARAP
 
     deformation, render, train, loss = preset_configs(preset)
-    loss = replace(loss, mask=Ramp(1.0), rigidity=Ramp(1.0), long_term=Ramp(0.3))
+    on = {"start": 0.0, "end": 0.0}  # from the first step
+    loss = {**loss, "mask": {**loss.get("mask", {}), "value": 1.0, **on},
+            "rigidity": {**loss.get("rigidity", {}), "value": 1.0, **on},
+            "long_term": {**loss.get("long_term", {}), "value": 0.3, **on}}
+    terms = builtin_terms(**loss)
     torch.manual_seed(0)
     model = RealNVPDeformation(deformation, num_frames=FRAMES).to(device)
-    module = TTOModule(model, KMeansARAP(KMeansARAPConfig()).to(device), train, loss, render)
+    module = TTOModule(model, KMeansARAP(KMeansARAPConfig()).to(device), terms, train, render)
     optimizer = module.configure_optimizers()["optimizer"]
-    batch = random_batch(train.pairs_per_step, train.points_per_pair, loss.match_fraction,
-                         device)
+    batch = random_batch(train.pairs_per_step, train.points_per_pair,
+                         combined_sampling(terms).match_fraction, device)
     weights = module.weights(train.steps)  # the last step: every ramp at its value
     autocast = (torch.autocast(device_type=device.split(":")[0], dtype=torch.bfloat16)
                 if precision == "bf16" else contextlib.nullcontext())

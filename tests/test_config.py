@@ -10,7 +10,7 @@ from hydra.core.global_hydra import GlobalHydra
 from omegaconf import OmegaConf
 
 from tapkit.config import conf_dir, register_configs
-from tapkit.registry import KINDS
+from tapkit.registry import BUILT_FROM_NODES, KINDS
 
 CONF = conf_dir()
 
@@ -40,13 +40,27 @@ def test_every_method_composes(composer):
 
 
 def test_every_component_option_composes(composer, host):
-    for kind in KINDS:
+    # Loss terms are not a group (one chosen); they are all fields of the loss node (below).
+    assert set(KINDS) - set(BUILT_FROM_NODES) == {"loss"}
+    for kind in BUILT_FROM_NODES:
         if kind == "tracker":
             continue
         for name in host.registry.names(kind):
             cfg = composer(["+method=omnimotion", f"{kind}={name}"])
             assert cfg[kind].name == name
             host.registry.config_of(kind, cfg[kind])  # validates against the dataclass
+
+
+def test_every_loss_term_is_a_node_of_the_loss_config(composer, host):
+    cfg = composer(["+method=omnimotion"])
+    names = host.registry.names_in_order("loss")
+    assert set(cfg.loss) == {"drop_max", *names}
+    for name in names:
+        config = host.registry.config_of("loss", cfg.loss[name], key=f"loss.{name}")
+        assert config.name == name
+    cfg = composer(["+method=omnimotion", "loss.scene_flow.points=3", "loss.mask.value=2"])
+    assert cfg.loss.scene_flow.points == 3 and cfg.loss.mask.value == 2
+    assert cfg.loss.mask.form == "distance"  # the rest of the node keeps its defaults
 
 
 @pytest.mark.parametrize("group", ["data", "preset", "trainer"])

@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from tapkit.components.weights import load_checkpoint
-from tapkit.engine.tracker import check_checkpoint
+from tapkit.engine.checkpoint import check_checkpoint
 from tapkit.errors import ConfigError, WeightsError
 
 REPO = Path(__file__).resolve().parents[1]

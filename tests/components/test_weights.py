@@ -1,20 +1,17 @@
 """Missing and unreadable weights: what :func:`find_checkpoint` and :func:`load_checkpoint`
-report, and the substitution :meth:`RunContext.build` makes (only for a missing
+report, and the substitution :meth:`ComponentBuilder.build` makes (only for a missing
 ``checkpoint: auto`` file, only with a ``fallback``), recorded for metrics.json."""
 
 from __future__ import annotations
 
 import logging
 
-import numpy as np
 import pytest
 import torch
-from omegaconf import OmegaConf
 
 from tapkit.components.weights import MissingWeights, find_checkpoint, load_checkpoint
 from tapkit.errors import WeightsError
-from tapkit.run import RunContext
-from tapkit.types import Clip
+from tapkit.pipeline.components import ComponentBuilder
 
 
 @pytest.fixture
@@ -25,12 +22,13 @@ def registry():
     return create_host(autoload=False, extra=("custom_components",)).registry
 
 
-def make_context(registry, tmp_path, flow=None, **nodes):
-    cfg = OmegaConf.create({"flow": {"name": "weighted_test", **(flow or {})},
-                            "matcher": {"name": "sift"}, "mask": {"name": "none"}, **nodes})
-    clip = Clip(name="tiny", frames=np.zeros((2, 16, 16, 3), np.uint8))
-    return RunContext(cfg=cfg, clip=clip, registry=registry, run_dir=tmp_path,
-                      cache_dir=tmp_path / "cache", device="cpu")
+def make_builder(registry, flow=None, **nodes):
+    """The run's component builder for these nodes (validated as a run validates them), for a
+    clip without masks, on the CPU."""
+    nodes = {"flow": {"name": "weighted_test", **(flow or {})}, "matcher": {"name": "sift"},
+             "mask": {"name": "none"}, **nodes}
+    configs = {kind: registry.config_of(kind, node) for kind, node in nodes.items()}
+    return ComponentBuilder(registry, configs, device="cpu", clip_has_masks=False)
 
 
 class TestFindCheckpoint:
@@ -82,17 +80,17 @@ class TestLoadCheckpoint:
 class TestBuildSubstitution:
     def test_missing_auto_checkpoint_runs_the_fallback_and_records_it(self, registry, tmp_path,
                                                                      caplog):
-        context = make_context(registry, tmp_path)
-        with caplog.at_level(logging.WARNING, logger="tapkit.run"):
-            flow = context.build("flow")
+        builder = make_builder(registry)
+        with caplog.at_level(logging.WARNING, logger="tapkit.pipeline.components"):
+            flow = builder.build("flow")
         assert type(flow).__name__ == "DISFlow"
-        record = context.components.ran["flow"]
+        record = builder.record.ran["flow"]
         assert record["name"] == "dis" and record["checkpoint"] == "none"
         assert record["requested"] == "weighted_test"
         assert "/nonexistent/tapkit-test-cache/weighted_test.pth" in record["reason"]
         reason = record["reason"].removeprefix("flow=weighted_test: ")
         assert reason.startswith("no checkpoint at ")
-        assert context.components.substitutions() == [
+        assert builder.record.substitutions() == [
             f"flow=dis ran instead of flow=weighted_test: {reason}"]
         warning = "\n".join(r.getMessage() for r in caplog.records)
         assert warning.count("flow=weighted_test:") == 1  # the prefix once
@@ -101,34 +99,34 @@ class TestBuildSubstitution:
         assert "flow.fallback=null" in warning
 
     def test_fallback_null_is_an_error(self, registry, tmp_path):
-        context = make_context(registry, tmp_path, flow={"fallback": None})
+        builder = make_builder(registry, flow={"fallback": None})
         with pytest.raises(MissingWeights, match="weighted_test.pth"):
-            context.build("flow")
-        assert "flow" not in context.components.ran
+            builder.build("flow")
+        assert "flow" not in builder.record.ran
 
     def test_an_explicit_missing_path_is_an_error_despite_the_fallback(self, registry,
                                                                         tmp_path):
         given = tmp_path / "my-weights.pth"
         # fallback stays at its default, "dis"
-        context = make_context(registry, tmp_path, flow={"checkpoint": str(given)})
+        builder = make_builder(registry, flow={"checkpoint": str(given)})
         with pytest.raises(MissingWeights) as info:
-            context.build("flow")
+            builder.build("flow")
         assert str(given) in str(info.value) and "example.org" in str(info.value)
-        assert "flow" not in context.components.ran
+        assert "flow" not in builder.record.ran
 
     def test_weight_free_components_record_checkpoint_none(self, registry, tmp_path):
-        context = make_context(registry, tmp_path, flow={"name": "dis"})
-        context.build("flow")
-        context.build("matcher")
-        context.build("mask")
-        ran = context.components.ran
+        builder = make_builder(registry, flow={"name": "dis"})
+        builder.build("flow")
+        builder.build("matcher")
+        builder.build("mask")
+        ran = builder.record.ran
         assert ran["flow"]["checkpoint"] == ran["matcher"]["checkpoint"] == "none"
         assert ran["mask"] == {"name": "none", "checkpoint": "none"}
         for name in ("farneback",):
-            other = make_context(registry, tmp_path, flow={"name": name})
+            other = make_builder(registry, flow={"name": name})
             other.build("flow")
-            assert other.components.ran["flow"]["checkpoint"] == "none"
+            assert other.record.ran["flow"]["checkpoint"] == "none"
         for name in ("color", "files"):
-            masks = make_context(registry, tmp_path, mask={"name": name})
+            masks = make_builder(registry, mask={"name": name})
             masks.build("mask")
-            assert masks.components.ran["mask"]["checkpoint"] == "none"
+            assert masks.record.ran["mask"]["checkpoint"] == "none"

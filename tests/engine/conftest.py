@@ -1,15 +1,42 @@
 """Fixtures of the engine tests: a hand-made Supervision with known flows and matches, and
-the ``test`` preset's sizes as TrainConfig/LossConfig objects."""
+the ``test`` preset's sizes as a TrainConfig and loss terms (:class:`Loss`)."""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pytest
 
-from tapkit.engine.config import LossConfig, Ramp, TrainConfig
+from tapkit.components.loss import LossTerm, Sampling, combined_sampling
+from tapkit.engine.config import TrainConfig
+from tapkit.engine.losses.terms import builtin_terms
 from tapkit.types import Matches
+
+
+@dataclass(frozen=True)
+class Loss:
+    """The built-in loss terms with per-term overrides (``loss.<term>`` nodes), as a run
+    builds them: ``loss.terms`` for :class:`~tapkit.engine.module.TTOModule`,
+    ``loss.sampling`` for :class:`~tapkit.engine.sampling.PairSampler`."""
+
+    nodes: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    def replace(self, **nodes: dict[str, Any]) -> Loss:
+        """These overrides on top of this one's, term by term (``mask={"value": 1.0}``)."""
+        merged = {name: dict(node) for name, node in self.nodes.items()}
+        for name, node in nodes.items():
+            merged[name] = {**merged.get(name, {}), **node}
+        return Loss(merged)
+
+    @property
+    def terms(self) -> list[LossTerm]:
+        return builtin_terms(**self.nodes)
+
+    @property
+    def sampling(self) -> Sampling:
+        return combined_sampling(self.terms)
 
 
 @dataclass
@@ -137,9 +164,10 @@ def test_train() -> TrainConfig:
 
 
 @pytest.fixture
-def test_loss() -> LossConfig:
+def test_loss() -> Loss:
     # A long-term weight, so the sampler draws match points (it draws none without one).
-    return LossConfig(match_fraction=0.25, mask_loss="reference", long_term=Ramp(0.3, 0.0, 0.0))
+    return Loss({"long_term": {"value": 0.3, "start": 0.0, "end": 0.0, "match_fraction": 0.25},
+                 "mask": {"form": "reference"}})
 
 
 #: The ``test`` preset's network sizes (conf/preset/test.yaml).
@@ -158,20 +186,34 @@ def tiny_scene():
     return generate_scene(SceneConfig(seed=0, num_frames=6, width=64, height=48))
 
 
+@dataclass
+class Run:
+    """What a run hands the tracker, built as :func:`tapkit.pipeline.run_pipeline` builds it."""
+
+    tracker: Any
+    inputs: Any  # tapkit.components.tracker.TrackInputs
+    builder: Any  # tapkit.pipeline.components.ComponentBuilder (builder.record.ran)
+    timer: Any  # tapkit.pipeline.components.StageTimer (timer.seconds)
+
+
 @pytest.fixture
-def make_context(host, tiny_scene, tmp_path):
-    """``make_context(run_dir, **overrides)``: a RunContext for the tiny scene at the test
-    preset's sizes, weight-free supervisors (dis, sift, files), built without Hydra."""
+def make_run(host, tiny_scene, tmp_path):
+    """``make_run(run_dir, clip=None, **overrides)``: the tracker and its TrackInputs for the
+    tiny scene (or ``clip``) at the test preset's sizes, weight-free supervisors (dis, sift,
+    files), built without Hydra (RunSettings, ComponentBuilder, prepare_inputs)."""
     from omegaconf import OmegaConf
 
-    from tapkit.run import RunContext
+    from tapkit.pipeline import RunSettings, prepare_inputs
+    from tapkit.pipeline.components import ComponentBuilder, StageTimer
     from tapkit.types import Clip
 
-    clip = Clip(name=tiny_scene.name, frames=tiny_scene.frames, masks=tiny_scene.tool_masks)
+    scene_clip = Clip(name=tiny_scene.name, frames=tiny_scene.frames,
+                      masks=tiny_scene.tool_masks)
 
-    def make(run_dir, **overrides):
+    def make(run_dir, clip=None, **overrides):
+        clip = scene_clip if clip is None else clip
         cfg = OmegaConf.create({
-            "seed": 0, "progress": False,
+            "seed": 0, "progress": False, "device": "cpu", "cache_dir": str(tmp_path / "cache"),
             "flow": {"name": "dis"}, "matcher": {"name": "sift"}, "mask": {"name": "files"},
             "deformation": TINY_REALNVP, "rigidity": {"name": "kmeans_arap"},
             "tracker": {"name": "tto"}, "preprocess": {},
@@ -180,13 +222,19 @@ def make_context(host, tiny_scene, tmp_path):
                       "start_interval": 2, "interval_growth": 0.3, "checkpoint_every": 5,
                       "log_every": 2, "tool_point_share": 0.25},
             "render": {"samples_per_ray": 8},
-            "loss": {"scene_flow_points": 8, "mask": {"value": 1.0, "start": 0.0, "end": 0.2},
+            "loss": {"scene_flow": {"points": 8},
+                     "mask": {"value": 1.0, "start": 0.0, "end": 0.2},
                      "rigidity": {"value": 1.0, "start": 0.0, "end": 0.2},
                      "long_term": {"value": 0.3}},
         })
         cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(
             [f"{k}={v}" for k, v in overrides.items()]))
-        return RunContext(cfg=cfg, clip=clip, registry=host.registry, run_dir=run_dir,
-                          cache_dir=tmp_path / "cache", device="cpu")
+        settings = RunSettings.from_config(cfg, host.registry, run_dir=run_dir)
+        builder = ComponentBuilder(host.registry, settings.components, settings.loss_terms,
+                                   device="cpu", clip_has_masks=clip.masks is not None)
+        tracker = builder.build("tracker")
+        timer = StageTimer()
+        inputs = prepare_inputs(tracker, clip, settings, builder, timer)
+        return Run(tracker=tracker, inputs=inputs, builder=builder, timer=timer)
 
     return make

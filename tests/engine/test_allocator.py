@@ -19,7 +19,7 @@ import pytest
 
 from tapkit.engine import allocator
 from tapkit.engine.config import TrainConfig
-from tapkit.engine.tracker import host_allocator
+from tapkit.engine.fit import host_allocator
 from tapkit.errors import ConfigError
 
 GLIBC_LINUX = allocator._why_not_tunable() is None
@@ -122,12 +122,12 @@ class TestTrackerSetting:
         assert allocator._state is None  # nothing was applied
 
     def test_the_setting_does_not_change_the_fingerprint(self):
-        from omegaconf import OmegaConf
+        from tapkit.engine.checkpoint import fingerprint
+        from tapkit.engine.config import RenderConfig
+        from tapkit.engine.losses.terms import builtin_terms
 
-        from tapkit.engine.config import LossConfig, RenderConfig
-        from tapkit.engine.tracker import fingerprint
-
-        cfg = OmegaConf.create({})
-        stamps = {fingerprint(cfg, TrainConfig(host_allocator=mode), LossConfig(),
-                              RenderConfig(), 10, 32, 32) for mode in allocator.MODES}
+        loss = {term.name: term.config for term in builtin_terms() if term.enabled()}
+        stamps = {fingerprint({"train": TrainConfig(host_allocator=mode), "loss": loss,
+                               "render": RenderConfig(), "clip": [10, 32, 32]})
+                  for mode in allocator.MODES}
         assert len(stamps) == 1  # a run resumes whichever way malloc was set

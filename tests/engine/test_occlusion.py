@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tapkit.trackers.config import TTOConfig
 from tapkit.engine.occlusion import mask_occlusion, query_on_tool
-from tapkit.engine.tracker import TTOTracker
 from tapkit.errors import ConfigError
+from tapkit.trackers.config import TTOConfig
+from tapkit.trackers.tto import TTOTracker
 from tapkit.types import Queries
 
 

@@ -1,5 +1,5 @@
 """The TTO tracker end to end on a tiny synthetic clip: tracks, checkpoints, logs, resume
-(tapkit.engine.tracker)."""
+(tapkit.trackers.tto, tapkit.engine.fit, tapkit.engine.checkpoint)."""
 
 from __future__ import annotations
 
@@ -9,8 +9,10 @@ import pytest
 from omegaconf import OmegaConf
 
 from tapkit.engine.config import TrainConfig
-from tapkit.engine.tracker import TTOTracker, find_resume_checkpoint, trainer_options
+from tapkit.engine.checkpoint import find_resume_checkpoint
+from tapkit.engine.fit import trainer_options
 from tapkit.errors import ConfigError
+from tapkit.trackers.tto import TTOTracker
 from tapkit.types import Queries
 
 
@@ -33,16 +35,16 @@ def _queries(scene) -> Queries:
     return Queries.from_tyx(scene.query_points, scene.group)
 
 
-def _track(context, scene, callbacks=()):
-    tracker = context.build("tracker")
+def _track(run, scene, callbacks=()):
+    tracker = run.tracker
     tracker.callbacks = list(callbacks)
-    return tracker, tracker.track(context, _queries(scene))
+    return tracker, tracker.track(run.inputs, _queries(scene))
 
 
-def test_tracks_checkpoints_and_logs(make_context, tiny_scene, tmp_path):
+def test_tracks_checkpoints_and_logs(make_run, tiny_scene, tmp_path):
     run_dir = tmp_path / "run"
-    context = make_context(run_dir)
-    tracker, tracks = _track(context, tiny_scene)
+    run = make_run(run_dir)
+    tracker, tracks = _track(run, tiny_scene)
     assert isinstance(tracker, TTOTracker)
     n, t = len(tiny_scene.query_points), tiny_scene.num_frames
     assert tracks.xy.shape == (n, t, 2) and np.isfinite(tracks.xy).all()
@@ -53,44 +55,44 @@ def test_tracks_checkpoints_and_logs(make_context, tiny_scene, tmp_path):
     assert np.allclose(tracks.xy[np.arange(n), q.t], q.xy, atol=1e-4)
     assert (run_dir / "checkpoints" / "last.ckpt").is_file()
     assert (run_dir / "logs" / "csv" / "version_0" / "metrics.csv").is_file()
-    assert {"deformation", "rigidity", "tracker"} <= set(context.components.ran)
-    assert context.components.ran["deformation"]["parameters"] > 0
-    assert {"preprocess", "train", "inference"} <= set(context.timer.seconds)
+    assert {"deformation", "rigidity", "tracker"} <= set(run.builder.record.ran)
+    assert run.builder.record.ran["deformation"]["parameters"] > 0
+    assert {"preprocess", "train", "inference"} <= set(run.timer.seconds)
     assert tracker.module.trainer.global_step == 10
 
 
 # The reference mask loss: cv2.distanceTransform(DIST_MASK_PRECISE), behind the distance
 # field of the default mask loss, is not bit-reproducible from call to call on small frames
 # (differences of ~4e-6 px), which is not what this test is about.
-BIT_EXACT = {"loss.mask_loss": "reference"}
+BIT_EXACT = {"loss.mask.form": "reference"}
 
 
-def test_resume_continues_and_equals_an_uninterrupted_run(make_context, tiny_scene, tmp_path):
-    _, whole = _track(make_context(tmp_path / "whole", **BIT_EXACT), tiny_scene)
+def test_resume_continues_and_equals_an_uninterrupted_run(make_run, tiny_scene, tmp_path):
+    _, whole = _track(make_run(tmp_path / "whole", **BIT_EXACT), tiny_scene)
 
     run_dir = tmp_path / "killed"
     with pytest.raises(_Killed):
-        _track(make_context(run_dir, **BIT_EXACT), tiny_scene, callbacks=[_KillAt(7)])
+        _track(make_run(run_dir, **BIT_EXACT), tiny_scene, callbacks=[_KillAt(7)])
     assert (run_dir / "checkpoints" / "last.ckpt").is_file()  # from step 5
 
-    tracker, resumed = _track(make_context(run_dir, **BIT_EXACT), tiny_scene)
+    tracker, resumed = _track(make_run(run_dir, **BIT_EXACT), tiny_scene)
     assert tracker.module.trainer.global_step == 10
     assert np.array_equal(resumed.xy, whole.xy)
     assert np.array_equal(resumed.occlusion_score, whole.occlusion_score)
 
     # A finished run resumed is not trained again, and gives the same tracks.
-    tracker, again = _track(make_context(run_dir, **BIT_EXACT), tiny_scene)
+    tracker, again = _track(make_run(run_dir, **BIT_EXACT), tiny_scene)
     assert np.array_equal(again.xy, whole.xy)
 
 
-def test_resume_refuses_another_configuration(make_context, tiny_scene, tmp_path):
+def test_resume_refuses_another_configuration(make_run, tiny_scene, tmp_path):
     run_dir = tmp_path / "run"
     with pytest.raises(_Killed):
-        _track(make_context(run_dir), tiny_scene, callbacks=[_KillAt(6)])
+        _track(make_run(run_dir), tiny_scene, callbacks=[_KillAt(6)])
     with pytest.raises(ConfigError, match="different configuration"):
-        _track(make_context(run_dir, **{"loss.flow": 2.0}), tiny_scene)
+        _track(make_run(run_dir, **{"loss.flow.value": 2.0}), tiny_scene)
     # ... unless asked to start afresh.
-    tracker, _ = _track(make_context(run_dir, **{"loss.flow": 2.0, "train.resume": False}),
+    tracker, _ = _track(make_run(run_dir, **{"loss.flow.value": 2.0, "train.resume": False}),
                         tiny_scene)
     assert tracker.module.trainer.global_step == 10
 
@@ -113,25 +115,25 @@ def test_find_resume_checkpoint(tmp_path):
 def test_trainer_options():
     train = TrainConfig(precision="bf16-mixed")
     cfg = OmegaConf.create({"trainer": {"accelerator": "cpu", "devices": 1}})
-    options = trainer_options(cfg, "cpu", train)
+    options = trainer_options(dict(cfg.trainer), "cpu", train)
     assert options["accelerator"] == "cpu" and options["precision"] == "bf16-mixed"
-    auto = trainer_options(OmegaConf.create({}), "cuda:1", train)
+    auto = trainer_options({}, "cuda:1", train)
     assert auto["accelerator"] == "gpu" and auto["devices"] == [1]
     with pytest.raises(ConfigError, match="no option"):
-        trainer_options(OmegaConf.create({"trainer": {"gpus": 2}}), "cpu", train)
+        trainer_options({"gpus": 2}, "cpu", train)
 
 
-def test_unreadable_checkpoint_is_a_clear_error(make_context, tiny_scene, tmp_path):
+def test_unreadable_checkpoint_is_a_clear_error(make_run, tiny_scene, tmp_path):
     run_dir = tmp_path / "run"
     (run_dir / "checkpoints").mkdir(parents=True)
     (run_dir / "checkpoints" / "last.ckpt").write_bytes(b"not a checkpoint")
     with pytest.raises(ConfigError, match="cannot read the checkpoint"):
-        _track(make_context(run_dir), tiny_scene)
+        _track(make_run(run_dir), tiny_scene)
 
 
 def test_layered_lift_labels_queries_by_the_masks():
+    from tapkit.engine.config import RenderConfig
     from tapkit.trackers.config import TTOConfig
-    from tapkit.engine.config import LossConfig, RenderConfig
 
     masks = np.zeros((3, 8, 10), bool)
     masks[1, 2:5, 3:6] = True
@@ -140,14 +142,14 @@ def test_layered_lift_labels_queries_by_the_masks():
     supervision = type("S", (), {"masks": masks})()
     render = RenderConfig(min_depth=0.0, max_depth=2.0)
     tracker = TTOTracker(TTOConfig(layered_lift=True))
-    layer, split = tracker._query_layers(queries, supervision, LossConfig(), render)
+    layer, split = tracker._query_layers(queries, supervision, render)
     assert layer.tolist() == [1, -1, -1] and split == 1.0  # the middle of the range
-    _, split = tracker._query_layers(queries, supervision, LossConfig(layer_split=0.7), render)
+    split_render = RenderConfig(min_depth=0.0, max_depth=2.0, layer_split=0.7)
+    _, split = tracker._query_layers(queries, supervision, split_render)
     assert split == 0.7
-    assert TTOTracker(TTOConfig())._query_layers(queries, supervision, LossConfig(),
-                                                 render) is None
+    assert TTOTracker(TTOConfig())._query_layers(queries, supervision, render) is None
     with pytest.raises(ConfigError, match="layered_lift"):
-        tracker._query_layers(queries, type("S", (), {"masks": None})(), LossConfig(), render)
+        tracker._query_layers(queries, type("S", (), {"masks": None})(), render)
 
 
 class _SeeCheckpointIO(L.Callback):
@@ -160,7 +162,7 @@ class _SeeCheckpointIO(L.Callback):
         self.names.append(type(trainer.strategy.checkpoint_io).__name__)
 
 
-def test_resume_refuses_a_checkpoint_trained_on_other_frames(make_context, tiny_scene,
+def test_resume_refuses_a_checkpoint_trained_on_other_frames(make_run, tiny_scene,
                                                              tmp_path):
     """Frames replaced in place (same count and size) are another clip: the checkpoint of the
     old frames is refused like one of another configuration (docs/robustness.md)."""
@@ -169,16 +171,18 @@ def test_resume_refuses_a_checkpoint_trained_on_other_frames(make_context, tiny_
     run_dir = tmp_path / "run"
     seen = _SeeCheckpointIO()
     with pytest.raises(_Killed):
-        _track(make_context(run_dir), tiny_scene, callbacks=[_KillAt(6), seen])
+        _track(make_run(run_dir), tiny_scene, callbacks=[_KillAt(6), seen])
     assert seen.names == ["AtomicCheckpointIO"]
     assert (run_dir / "checkpoints" / "last.ckpt").is_file()
 
-    context = make_context(run_dir)
-    frames = context.clip.frames.copy()
+    from tapkit.types import Clip
+
+    clip = Clip(name=tiny_scene.name, frames=tiny_scene.frames, masks=tiny_scene.tool_masks)
+    frames = clip.frames.copy()
     frames[..., 0] = 255 - frames[..., 0]
-    context = dataclasses.replace(context, clip=dataclasses.replace(context.clip, frames=frames))
+    run = make_run(run_dir, clip=dataclasses.replace(clip, frames=frames))
     with pytest.raises(ConfigError, match="different configuration or from other frames"):
-        _track(context, tiny_scene)
+        _track(run, tiny_scene)
 
 
 class TestAtomicCheckpointIO:
@@ -187,7 +191,7 @@ class TestAtomicCheckpointIO:
 
         import torch
 
-        from tapkit.engine.tracker import atomic_checkpoint_io
+        from tapkit.engine.checkpoint import atomic_checkpoint_io
         from tapkit.errors import DataError
 
         io = atomic_checkpoint_io()
@@ -211,7 +215,7 @@ class TestAtomicCheckpointIO:
 
         import torch
 
-        from tapkit.engine.tracker import atomic_checkpoint_io
+        from tapkit.engine.checkpoint import atomic_checkpoint_io
 
         renames = []
         real_replace = os.replace

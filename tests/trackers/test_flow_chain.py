@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from tapkit.trackers.config import FlowChainConfig
 from tapkit.testing import TrackerContract
+from tapkit.trackers.config import FlowChainConfig
 from tapkit.trackers.flow_chain import FlowChainTracker, sample_flow
 from tapkit.types import Queries
 

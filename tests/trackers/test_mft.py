@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from tapkit.trackers.config import FlowChainConfig, MFTConfig
 from tapkit.errors import ConfigError
 from tapkit.testing import TrackerContract
+from tapkit.trackers.config import FlowChainConfig, MFTConfig
 from tapkit.trackers.flow_chain import FlowChainTracker
 from tapkit.trackers.mft import MFTTracker, needed_pairs
 from tapkit.types import Queries
@@ -219,20 +219,22 @@ def test_a_rerun_reuses_the_cached_flows(tmp_path, monkeypatch):
     contract = TestMFTContract()
     clip = contract.make_clip()
     queries = Queries(t=[0, 3], xy=[[20.0, 20.0], [30.0, 24.0]])
-    context = contract.make_context(clip, tmp_path)
-    first = mft().track(context, queries)
+    tracker = mft()
+    inputs = contract.make_inputs(tracker, clip, tmp_path)
+    first = tracker.track(inputs, queries)
     files = sorted(p.name for p in (tmp_path / "cache").rglob("*.npz"))
     assert files
 
-    flow = context.build("flow")  # the same object: flow components are built once
+    flow = inputs.components["flow"]  # the flow component the run built for the tracker
 
     def no_flow(*args, **kwargs):
         raise AssertionError("the rerun computed a flow")
 
     monkeypatch.setattr(flow, "_pair_flow", no_flow)
-    again = contract.make_context(clip, tmp_path)
-    again._built["flow"] = flow
-    second = mft().track(again, queries)
+    tracker = mft()
+    again = contract.make_inputs(tracker, clip, tmp_path)
+    again.components["flow"] = flow
+    second = tracker.track(again, queries)
     np.testing.assert_array_equal(first.xy, second.xy)
     assert sorted(p.name for p in (tmp_path / "cache").rglob("*.npz")) == files
 

@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from tools.scenes import H, W, apply, pose, scene
 
-from tapkit.trackers.config import ToolChainConfig
 from tapkit.errors import ConfigError
 from tapkit.testing import TrackerContract
 from tapkit.tools.motion import estimate_tool_motion
+from tapkit.trackers.config import ToolChainConfig
 from tapkit.trackers.tool_chain import ToolChainTracker, tissue_flow
 from tapkit.types import Clip, Queries
 
@@ -72,12 +72,10 @@ class TestToolChainContract(TrackerContract):
 
 
 def test_no_masks_is_a_clear_error():
-    class Context:
-        clip = None
+    from tapkit.components.tracker import TrackInputs
 
-        @staticmethod
-        def build(kind):
-            return None
-
+    assert ToolChainTracker.uses == ("mask", "flow")
+    inputs = TrackInputs(clip=None, components={"mask": None, "flow": None}, settings=None,
+                         run_dir=None)  # what a run with mask=none hands the tracker
     with pytest.raises(ConfigError, match="mask=none"):
-        ToolChainTracker(ToolChainConfig()).track(Context(), Queries(t=[0], xy=[[0.0, 0.0]]))
+        ToolChainTracker(ToolChainConfig()).track(inputs, Queries(t=[0], xy=[[0.0, 0.0]]))
