@@ -15,6 +15,7 @@ cumulative product of 32 factors loses too much in bf16).
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 #: The reference's guard inside the transmittance product.
 TRANSMITTANCE_EPS = 1e-10
@@ -43,6 +44,33 @@ def denormalize_coords(xy_n: torch.Tensor, height: int, width: int) -> torch.Ten
         [(xy_n[..., 0] + 1.0) * ((width - 1) / 2.0), (xy_n[..., 1] + 1.0) * ((height - 1) / 2.0)],
         -1,
     )
+
+
+def sample_bilinear(maps: torch.Tensor, xy: torch.Tensor,
+                    padding_mode: str = "border") -> torch.Tensor:
+    """Bilinear values of per-row maps at pixels: the engine's one bilinear sampler.
+
+    Pixel centres are at integer (x, y) (``align_corners=True``, as the reference); outside
+    the map ``padding_mode`` decides (``"border"``: the nearest edge value, ``"zeros"``).
+    Runs in fp32 whatever autocast says.
+
+    Args:
+        maps: [B, H, W] or [B, H, W, C], any dtype (uint8 images, bool masks, float fields).
+        xy: float [B, N, 2] (x, y) pixels of each row's map.
+        padding_mode: ``grid_sample``'s.
+
+    Returns:
+        float32 [B, N] (or [B, N, C]).
+    """
+    height, width = maps.shape[1:3]
+    channels = maps.ndim == 4
+    image = maps.to(torch.float32)
+    image = image.permute(0, 3, 1, 2) if channels else image[:, None]  # [B, C, H, W]
+    grid = normalize_coords(xy.to(torch.float32), height, width)[:, None]  # [B, 1, N, 2]
+    with torch.autocast(device_type=xy.device.type, enabled=False):
+        out = F.grid_sample(image, grid, mode="bilinear", padding_mode=padding_mode,
+                            align_corners=True)[:, :, 0]  # [B, C, N]
+    return out.permute(0, 2, 1) if channels else out[:, 0]
 
 
 def nominal_depths(

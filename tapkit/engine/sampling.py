@@ -46,6 +46,7 @@ import torch
 from tapkit.components.loss import Sampling
 from tapkit.engine.batch import PairBatch
 from tapkit.engine.config import TrainConfig
+from tapkit.engine.render import sample_bilinear
 from tapkit.engine.schedule import max_interval, pair_probabilities, pair_weight
 
 log = logging.getLogger(__name__)
@@ -186,37 +187,6 @@ def _concat(parts: list[np.ndarray]) -> torch.Tensor:
     if not parts:
         return torch.zeros((0, 2))
     return torch.from_numpy(np.concatenate(parts).astype(np.float32))
-
-
-def _bilinear(image: torch.Tensor, frame: int, xy: torch.Tensor, width: int) -> torch.Tensor:
-    """Bilinear lookup in a flattened per-frame image.
-
-    Args:
-        image: [T, H*W, C] (any dtype), or [T, H*W].
-        frame: the frame index.
-        xy: float [M, 2] (x, y) pixels inside the frame.
-        width: W.
-
-    Returns:
-        float32 [M, C] (or [M]).
-    """
-    height = image.shape[1] // width
-    x = xy[:, 0].clamp(0, width - 1)
-    y = xy[:, 1].clamp(0, height - 1)
-    x0 = x.floor().long().clamp(max=max(width - 2, 0))
-    y0 = y.floor().long().clamp(max=max(height - 2, 0))
-    x1, y1 = (x0 + 1).clamp(max=width - 1), (y0 + 1).clamp(max=height - 1)
-    wx, wy = x - x0, y - y0
-    img = image[frame]
-    if img.ndim == 2:
-        wx, wy = wx[:, None], wy[:, None]
-
-    def at(yy: torch.Tensor, xx: torch.Tensor) -> torch.Tensor:
-        return img[yy * width + xx].to(torch.float32)
-
-    top = at(y0, x0) * (1 - wx) + at(y0, x1) * wx
-    bottom = at(y1, x0) * (1 - wx) + at(y1, x1) * wx
-    return top * (1 - wy) + bottom * wy
 
 
 class PairSampler:
@@ -442,8 +412,9 @@ class PairSampler:
             a, target = self.matches.xy_i[rows], self.matches.xy_j[rows]
             frame = int(frames_i[b])
             xy_i[b, tail], xy_j[b, tail] = a, target
-            rgb_i[b, tail] = _bilinear(self.rgb, frame, a, self.width) / 255.0
-            tool_i[b, tail] = _bilinear(self.tool, frame, a, self.width)
+            hw = (self.height, self.width)
+            rgb_i[b, tail] = sample_bilinear(self.rgb[frame].view(*hw, 3)[None], a[None])[0] / 255.0
+            tool_i[b, tail] = sample_bilinear(self.tool[frame].view(*hw)[None], a[None])[0]
             weight[b, tail] = w_pair[b] if self.train.match_decay else 1.0
             flow_valid[b, tail] = True
             is_match[b, tail] = True

@@ -9,31 +9,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from tapkit.engine.render import normalize_coords
+from tapkit.engine.render import sample_bilinear
 
 #: Tool-mask values above this are tool pixels in the reference (200 of 255).
 REFERENCE_TOOL_THRESHOLD = 200.0 / 255.0
-
-
-def _sample_map(field: torch.Tensor, xy: torch.Tensor, padding_mode: str) -> torch.Tensor:
-    """Bilinear value of per-pair maps at pixels (align_corners=True, as the reference).
-
-    Args:
-        field: float or bool [B, H, W].
-        xy: float [B, N, 2] pixels.
-        padding_mode: grid_sample's.
-
-    Returns:
-        float [B, N].
-    """
-    height, width = field.shape[-2:]
-    grid = normalize_coords(xy.float(), height, width)[:, None]  # [B, 1, N, 2]
-    with torch.autocast(device_type=xy.device.type, enabled=False):
-        out = F.grid_sample(
-            field[:, None].float(), grid, mode="bilinear", padding_mode=padding_mode,
-            align_corners=True,
-        )
-    return out[:, 0, 0]
 
 
 def mask_loss_reference(
@@ -59,7 +38,7 @@ def mask_loss_reference(
     Returns:
         Scalar; 0, not NaN, without tool points.
     """
-    sampled = _sample_map(mask_j, xy_j_pred, "zeros")
+    sampled = sample_bilinear(mask_j, xy_j_pred, "zeros")
     target = tool_i_values.to(sampled.dtype)
     selected = target > threshold
     if valid is not None:
@@ -133,7 +112,7 @@ def mask_loss_distance(
     Returns:
         Scalar; 0 when no point takes part.
     """
-    f = _sample_map(field_j, xy_j_pred, "border")
+    f = sample_bilinear(field_j, xy_j_pred, "border")
     tool = tool_i_values.to(f.dtype) > threshold
     cost = torch.where(tool, F.relu(f + margin), F.relu(margin - f))
     weight = torch.where(tool, 1.0, tissue_weight).to(f.dtype)
