@@ -6,28 +6,30 @@ from __future__ import annotations
 from tapkit.engine import config as e
 from tapkit.hookspecs import hookimpl
 
+#: (name, config dataclass, class in tapkit.engine.losses.terms, description), in sum order.
+TERMS = (
+    ("flow", e.FlowTermConfig, "FlowTerm", "flow L1 in pixels"),
+    ("flow_grad", e.FlowGradTermConfig, "FlowGradTerm", "the reference's flow 'gradient' loss"),
+    ("photometric", e.PhotometricTermConfig, "PhotometricTerm",
+     "rendered colour MSE + its gradient loss"),
+    ("depth_range", e.DepthRangeTermConfig, "DepthRangeTerm",
+     "mapped samples inside the depth range"),
+    ("distortion", e.DistortionTermConfig, "DistortionTerm",
+     "mip-NeRF 360 distortion of the compositing weights"),
+    ("scene_flow", e.SceneFlowTermConfig, "SceneFlowTerm",
+     "scene-flow smoothness over frames i - 1, i, i + 1"),
+    ("sphere", e.SphereTermConfig, "SphereTerm", "canonical sphere prior"),
+    ("mask", e.MaskTermConfig, "MaskTerm",
+     "SurgMotion's tool-mask loss (tool points inside the tool masks)"),
+    ("rigidity", e.RigidityTermConfig, "RigidityTerm",
+     "the rigidity component's cost on tool points (SurgMotion's ARAP)"),
+    ("layers", e.LayersTermConfig, "LayersTerm", "tools in front of the tissue (depth layers)"),
+    ("long_term", e.LongTermTermConfig, "LongTermTerm",
+     "SurgMotion's long-term loss on long-range matches"),
+)
+
 
 @hookimpl
 def tapkit_register_components(registry) -> None:
-    add = registry.add
-    terms = "tapkit.engine.losses.terms"
-    add("loss", "flow", e.FlowTermConfig, f"{terms}.FlowTerm", "flow L1 in pixels")
-    add("loss", "flow_grad", e.FlowGradTermConfig, f"{terms}.FlowGradTerm",
-        "the reference's flow 'gradient' loss")
-    add("loss", "photometric", e.PhotometricTermConfig, f"{terms}.PhotometricTerm",
-        "rendered colour MSE + its gradient loss")
-    add("loss", "depth_range", e.DepthRangeTermConfig, f"{terms}.DepthRangeTerm",
-        "mapped samples inside the depth range")
-    add("loss", "distortion", e.DistortionTermConfig, f"{terms}.DistortionTerm",
-        "mip-NeRF 360 distortion of the compositing weights")
-    add("loss", "scene_flow", e.SceneFlowTermConfig, f"{terms}.SceneFlowTerm",
-        "scene-flow smoothness over frames i - 1, i, i + 1")
-    add("loss", "sphere", e.SphereTermConfig, f"{terms}.SphereTerm", "canonical sphere prior")
-    add("loss", "mask", e.MaskTermConfig, f"{terms}.MaskTerm",
-        "SurgMotion's tool-mask loss (tool points inside the tool masks)")
-    add("loss", "rigidity", e.RigidityTermConfig, f"{terms}.RigidityTerm",
-        "the rigidity component's cost on tool points (SurgMotion's ARAP)")
-    add("loss", "layers", e.LayersTermConfig, f"{terms}.LayersTerm",
-        "tools in front of the tissue (depth layers)")
-    add("loss", "long_term", e.LongTermTermConfig, f"{terms}.LongTermTerm",
-        "SurgMotion's long-term loss on long-range matches")
+    for name, config, cls, description in TERMS:
+        registry.add("loss", name, config, f"tapkit.engine.losses.terms.{cls}", description)
