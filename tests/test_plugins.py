@@ -55,9 +55,12 @@ def tapkit_register_components(registry):
 class TestDiscovery:
     def test_builtins_register_through_the_hook(self):
         host = plugins.create_host(autoload=False)
-        assert [p.source for p in host.plugins] == ["builtin"]
+        # The components, then the engine's loss terms: two built-in plugins.
+        assert [(p.module, p.source) for p in host.plugins] == [
+            ("tapkit.builtin.plugin", "builtin"), ("tapkit.engine.plugin", "builtin")]
         assert "dis" in host.registry.names("flow")
         assert host.registry.get("flow", "dis").plugin == "tapkit.builtin.plugin"
+        assert host.registry.get("loss", "flow").plugin == "tapkit.engine.plugin"
 
     def test_entry_point_plugin_is_found(self, fake_plugins):
         fake_plugins("good", GOOD)
@@ -141,8 +144,11 @@ class TestRegistrationThroughPluggy:
         fake_plugins("good", GOOD)
         fake_plugins("alias", SPECNAME)
         plugins.create_host(autoload=True)
-        builtin = [c for c in calls if c == "tapkit.builtin.plugin"]
-        assert calls == builtin + ["good", "alias"] and builtin
+        builtin = [c for c in calls if c in plugins.BUILTIN_PLUGINS]
+        assert calls == builtin + ["good", "alias"]
+        # Each built-in plugin once, in order: the components, then the loss terms.
+        assert list(dict.fromkeys(builtin)) == list(plugins.BUILTIN_PLUGINS)
+        assert builtin == sorted(builtin, key=plugins.BUILTIN_PLUGINS.index)
 
 
 class TestFailureIsolation:

@@ -7,7 +7,7 @@ statistics are small and loaded up front; count maps are memory-mapped.
 Validity: each :class:`PairFlow` carries two clean masks, ``cycle_valid`` and
 ``occluded_reliable``; the training loader decides how to combine them with its own tests
 (the reference's OR with the in-range test, docs/reference.md §7.2, lives behind
-``loss.flow_validity`` in the engine, not here).
+``loss.flow.validity`` in the engine, not here).
 """
 
 from __future__ import annotations

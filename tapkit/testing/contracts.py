@@ -322,3 +322,86 @@ class TrackerContract(_Contract):
     def test_describe(self) -> None:
         info = self.make_component().describe()
         assert isinstance(info, dict) and info.get("name")
+
+
+class LossTermContract(_Contract):
+    """Contract of kind ``loss``: a term computes a finite scalar from a step's
+    :class:`~tapkit.components.loss.TermInputs`, attached to the model's graph, with a weight
+    schedule within ``[0, value]`` and a valid :class:`~tapkit.components.loss.Sampling`.
+
+    ``make_component`` returns the term (``MyTerm(MyTermConfig(value=1.0))``). The inputs are
+    the forward pass of a small Real-NVP model on a random batch of 2 pairs x 16 points of a
+    24 x 32 clip with tool masks and match points.
+    """
+
+    num_frames = 4
+    height = 24
+    width = 32
+
+    def make_inputs(self) -> Any:
+        """The step the term is computed on."""
+        import torch
+
+        from tapkit.components.loss import TermInputs
+        from tapkit.engine.batch import PairBatch
+        from tapkit.engine.config import RenderConfig
+        from tapkit.engine.forward import forward_pairs
+        from tapkit.engine.losses import tool_distance_field
+        from tapkit.models.config import RealNVPConfig
+        from tapkit.models.realnvp import RealNVPDeformation
+
+        g = torch.Generator().manual_seed(0)
+        torch.manual_seed(0)
+        b, n, h, w = 2, 16, self.height, self.width
+        scale = torch.tensor([w - 1.0, h - 1.0])
+        masks = torch.zeros((b, h, w), dtype=torch.bool)
+        masks[:, 6:14, 8:20] = True
+        batch = PairBatch(
+            frames_i=torch.tensor([1, 2]), frames_j=torch.tensor([2, 0]),
+            xy_i=torch.rand(b, n, 2, generator=g) * scale,
+            xy_j=torch.rand(b, n, 2, generator=g) * scale,
+            rgb_i=torch.rand(b, n, 3, generator=g),
+            weight=torch.ones(b, n), flow_valid=torch.ones(b, n, dtype=torch.bool),
+            is_match=torch.arange(n).expand(b, n) >= n - 4,
+            tool_i=(torch.rand(b, n, generator=g) > 0.5).float(),
+            tool_field_j=torch.stack([tool_distance_field(m) for m in masks]),
+            height=h, width=w,
+        )
+        render = RenderConfig(samples_per_ray=4)
+        model = RealNVPDeformation(RealNVPConfig().sized("test"), num_frames=self.num_frames)
+        outputs = forward_pairs(model, batch, render, stratified=False)
+        return TermInputs(batch=batch, outputs=outputs, model=model, rigidity=None,
+                          render=render)
+
+    def test_scalar_finite_with_graph(self) -> None:
+        import torch
+
+        term = self.make_component()
+        inputs = self.make_inputs()
+        if not term.applies(inputs):
+            return
+        value = term(inputs)
+        assert isinstance(value, torch.Tensor) and value.ndim == 0
+        assert bool(torch.isfinite(value))
+        assert value.requires_grad, "the term must carry gradient to the model"
+
+    def test_weight_schedule(self) -> None:
+        term = self.make_component()
+        value = float(term.config.value)
+        total = 1000
+        weights = [term.weight(step, total) for step in range(0, total + 1, 50)]
+        assert all(isinstance(w, float) for w in weights)
+        assert all(min(0.0, value) <= w <= max(0.0, value) for w in weights)
+        assert weights[-1] == value  # every schedule reaches its value by the last step
+        assert term.enabled() == (value != 0.0) or not term.enabled()
+
+    def test_sampling_and_describe(self) -> None:
+        from tapkit.components.loss import TOOL_FIELDS, Sampling
+
+        term = self.make_component()
+        need = term.sampling()
+        assert isinstance(need, Sampling)
+        assert 0.0 <= need.match_fraction <= 1.0
+        assert need.tool_field in (None, *TOOL_FIELDS)
+        info = term.describe()
+        assert isinstance(info, dict) and info.get("name") == term.name

@@ -62,7 +62,7 @@ class TTOConfig(ComponentConfig):
     mask_occlusion: str = "off"
     mask_occlusion_px: int = 2  # margin: tissue inside the mask eroded by it, tools outside dilated
     # Lift each query from its own depth layer: tool queries (on a tool mask in their frame)
-    # from the ray's samples in front of loss.layer_split, tissue queries from those behind it
+    # from the ray's samples in front of render.layer_split, tissue queries from those behind it
     # (tapkit.engine.inference.track_points). For runs trained with the layer prior
     # (loss.layers); needs a mask provider.
     layered_lift: bool = False

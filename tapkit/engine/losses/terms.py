@@ -159,5 +159,6 @@ def builtin_terms(**nodes: dict) -> list[LossTerm]:
     unknown = sorted(set(nodes) - set(names))
     if unknown:
         raise ConfigError(f"no built-in loss term {unknown[0]!r}", hint=f"the terms: {names}")
-    return [registry.build("loss", {"name": name, **nodes.get(name, {})})
-            for name in names]
+    configs = [registry.config_of("loss", {"name": name, **nodes.get(name, {})},
+                                  key=f"loss.{name}") for name in names]
+    return [registry.build("loss", config) for config in configs]
