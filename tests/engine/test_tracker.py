@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from omegaconf import OmegaConf
 
-from tapkit.engine.config import TrainConfig
 from tapkit.engine.checkpoint import find_resume_checkpoint
+from tapkit.engine.config import TrainConfig
 from tapkit.engine.fit import trainer_options
 from tapkit.errors import ConfigError
 from tapkit.trackers.tto import TTOTracker
