@@ -98,7 +98,7 @@ class FlowTermConfig(TermConfig):
     """Flow L1 in pixels between the prediction and the flow supervisor's target."""
 
     name: str = "flow"
-    value: float = 1.0
+    value: float = 1.0  # the weight (reference: the same)
     validity: str = "and"  # "and": loader validity AND in range; "or": the reference bug (7.2)
 
 
@@ -107,8 +107,8 @@ class FlowGradTermConfig(RampedTermConfig):
     """The reference's flow "gradient" loss (differences of consecutive listed points)."""
 
     name: str = "flow_grad"
-    value: float = 0.1
-    end: float = 0.5
+    value: float = 0.1  # the weight (reference: the same)
+    end: float = 0.5  # full weight from here (fraction of train.steps)
     validity: str = "and"  # as loss.flow.validity
 
 
@@ -117,8 +117,8 @@ class PhotometricTermConfig(RampedTermConfig):
     """Rendered colour MSE plus its "gradient" loss."""
 
     name: str = "photometric"
-    value: float = 10.0
-    end: float = 0.5
+    value: float = 10.0  # the weight (reference: the same)
+    end: float = 0.5  # full weight from here (fraction of train.steps)
 
 
 @dataclass
@@ -126,7 +126,7 @@ class DepthRangeTermConfig(TermConfig):
     """Keeps mapped samples inside [render.min_depth, render.max_depth]."""
 
     name: str = "depth_range"
-    value: float = 10.0
+    value: float = 10.0  # the weight (reference: the same)
 
 
 @dataclass
@@ -134,9 +134,9 @@ class DistortionTermConfig(RampedTermConfig):
     """mip-NeRF 360's distortion loss on the compositing weights."""
 
     name: str = "distortion"
-    value: float = 10.0
-    start: float = 0.4
-    end: float = 0.6
+    value: float = 10.0  # the weight (reference: the same)
+    start: float = 0.4  # ramp starts here (fraction of train.steps)
+    end: float = 0.6  # full weight from here (fraction of train.steps)
 
 
 @dataclass
@@ -153,7 +153,7 @@ class SphereTermConfig(TermConfig):
     """Canonical-sphere prior (the reference computes it with weight 0)."""
 
     name: str = "sphere"
-    value: float = 0.0
+    value: float = 0.0  # weight (the reference computes it with weight 0)
 
 
 @dataclass
@@ -161,9 +161,9 @@ class MaskTermConfig(RampedTermConfig):
     """SurgMotion's tool-mask loss: tool points land inside frame j's tool masks."""
 
     name: str = "mask"
-    value: float = 0.0
-    start: float = 0.2
-    end: float = 0.2
+    value: float = 0.0  # weight (off; SurgMotion sets 100: docs/methods.md)
+    start: float = 0.2  # ramp starts here (fraction of train.steps)
+    end: float = 0.2  # full weight from here (fraction of train.steps)
     form: str = "distance"  # "distance": signed-distance field; "reference": the reference's
     #                         one-sided bilinear MSE on the binary mask (7.4)
     tissue_weight: float = 0.0  # distance form: weight of keeping tissue points off the tools
@@ -178,9 +178,9 @@ class RigidityTermConfig(RampedTermConfig):
     """The rigidity prior's cost (the ``rigidity`` component, e.g. K-means ARAP)."""
 
     name: str = "rigidity"
-    value: float = 0.0
-    start: float = 0.2
-    end: float = 0.2
+    value: float = 0.0  # weight (off; SurgMotion sets 100: docs/methods.md)
+    start: float = 0.2  # ramp starts here (fraction of train.steps)
+    end: float = 0.2  # full weight from here (fraction of train.steps)
 
 
 @dataclass
@@ -188,7 +188,7 @@ class LayersTermConfig(RampedTermConfig):
     """tapkit's tool layer prior: tools in front of render.layer_split, tissue behind it."""
 
     name: str = "layers"
-    value: float = 0.0
+    value: float = 0.0  # weight (off; SurgMotion sets 1)
     margin: float = 0.1  # half the depth gap kept between the layers
 
 
@@ -197,7 +197,7 @@ class LongTermTermConfig(RampedTermConfig):
     """SurgMotion's long-term loss on long-range matches (pixels, like the flow loss)."""
 
     name: str = "long_term"
-    value: float = 0.0
+    value: float = 0.0  # weight (off; SurgMotion sets 0.3)
     match_fraction: float = 0.25  # share of each pair's points taken from matches (SM: 64/256)
 
 

@@ -159,7 +159,7 @@ def fit(
         find_resume_checkpoint,
         fingerprint,
     )
-    from tapkit.engine.data import PairDataModule
+    from tapkit.engine.datamodule import PairDataModule
     from tapkit.engine.interrupt import InterruptGuard
     from tapkit.engine.module import TTOModule
     from tapkit.engine.precision import choose_precision

@@ -1,4 +1,5 @@
-"""Every field of the built-in component configs and of the preprocess config is commented.
+"""Every field of the built-in component configs (supervisors, trackers, models, loss terms,
+the train and render nodes) and of the preprocess config is commented.
 
 The plugins' ``test_every_config_field_is_commented`` requires a ``#`` on the field's line;
 this is the same rule, read with ``tokenize`` so that a comment may also sit on the field's
@@ -22,6 +23,9 @@ from dataclasses import dataclass
 import pytest
 
 import tapkit.builtin.config as builtin_config
+import tapkit.engine.config as engine_config
+import tapkit.models.config as model_config
+import tapkit.trackers.config as tracker_config
 from tapkit.preprocess.config import PreprocessConfig
 
 #: ``name`` is the option's own name ("dis" for flow=dis): the plugins' tests exempt it too.
@@ -61,16 +65,23 @@ def uncommented_fields(cls: type) -> list[str]:
     return missing
 
 
+def _configs_of(module) -> list[type]:
+    return [obj for _, obj in inspect.getmembers(module, inspect.isclass)
+            if dataclasses.is_dataclass(obj) and obj.__module__ == module.__name__]
+
+
+#: The built-in components' configs: supervisors, trackers, models and loss terms (with the
+#: train / render nodes that live beside the terms).
 BUILTIN_CONFIGS = [
-    obj
-    for _, obj in inspect.getmembers(builtin_config, inspect.isclass)
-    if dataclasses.is_dataclass(obj) and obj.__module__ == builtin_config.__name__
+    *_configs_of(builtin_config), *_configs_of(tracker_config), *_configs_of(model_config),
+    *_configs_of(engine_config),
 ]
 
 
 def test_every_builtin_config_is_found():
     names = {cls.__name__ for cls in BUILTIN_CONFIGS}
-    assert {"DISConfig", "FarnebackConfig", "SIFTConfig", "ColorMasksConfig", "TTOConfig"} <= names
+    assert {"DISConfig", "FarnebackConfig", "SIFTConfig", "ColorMasksConfig", "TTOConfig",
+            "RealNVPConfig", "MaskTermConfig", "TrainConfig"} <= names
 
 
 @pytest.mark.parametrize("cls", [*BUILTIN_CONFIGS, PreprocessConfig], ids=lambda c: c.__name__)

@@ -1,5 +1,5 @@
 """The Lightning module: training lowers the flow loss, the NaN guard, schedules, optimiser
-groups (tapkit.engine.module, tapkit.engine.data)."""
+groups (tapkit.engine.module, tapkit.engine.datamodule)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import torch
 from conftest import FakeSupervision, Loss, fake_frames
 
 from tapkit.engine.config import RenderConfig, TrainConfig
-from tapkit.engine.data import PairDataModule
+from tapkit.engine.datamodule import PairDataModule
 from tapkit.engine.forward import forward_pairs
 from tapkit.engine.module import TrainingDiverged, TTOModule
 from tapkit.engine.sampling import PairSampler
