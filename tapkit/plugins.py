@@ -79,9 +79,7 @@ class PluginHost:
                 self.failures.append(PluginFailure(name, name, "searchpath", _describe(exc)))
                 self.manager.unregister(impl.plugin)
                 self.plugins = [p for p in self.plugins if p.name != name]
-                for specs in self.registry._specs.values():  # its components go with it
-                    for key in [k for k, spec in specs.items() if spec.plugin == name]:
-                        del specs[key]
+                self.registry.remove_plugin(name)  # its components go with it
                 continue
             paths.extend(result or [])
         return paths
@@ -184,18 +182,16 @@ def _register_components(host: PluginHost, order: list[ModuleType]) -> None:
             continue
         name = manager.get_name(module) or module.__name__
         others = [p for p in manager.get_plugins() if p is not module]
-        host.registry._current_plugin = name
-        snapshot = {k: dict(v) for k, v in host.registry._specs.items()}
         try:
-            manager.subset_hook_caller(hook, remove_plugins=others)(registry=host.registry)
+            # A plugin that raises leaves nothing half-registered (Registry.registering).
+            with host.registry.registering(name):
+                manager.subset_hook_caller(hook, remove_plugins=others)(registry=host.registry)
         except KeyboardInterrupt:
             raise
         except BaseException as exc:  # SystemExit included: isolate the plugin
-            host.registry._specs = snapshot  # drop whatever it half-registered
             log.warning("tapkit plugin %r failed to register its components: %s", name, exc)
             host.failures.append(PluginFailure(name, module.__name__, "register", _describe(exc)))
             host.plugins = [p for p in host.plugins if p.name != name]
-    host.registry._current_plugin = "?"
 
 
 def _describe(exc: BaseException) -> str:

@@ -8,8 +8,10 @@ component class is imported and instantiated. A config node names its component 
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import importlib
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -108,6 +110,27 @@ class Registry:
         self._specs[kind][name] = ComponentSpec(
             kind, name, config, target, self._current_plugin, description
         )
+
+    @contextlib.contextmanager
+    def registering(self, plugin: str) -> Iterator[None]:
+        """Registrations inside are ``plugin``'s; if the block raises, everything it added is
+        dropped (a failing plugin leaves no half-registered components) and the error goes on.
+        """
+        self._current_plugin = plugin
+        snapshot = {kind: dict(specs) for kind, specs in self._specs.items()}
+        try:
+            yield
+        except BaseException:
+            self._specs = snapshot
+            raise
+        finally:
+            self._current_plugin = "?"
+
+    def remove_plugin(self, plugin: str) -> None:
+        """Drop every component ``plugin`` registered (it failed after registering)."""
+        for specs in self._specs.values():
+            for name in [n for n, spec in specs.items() if spec.plugin == plugin]:
+                del specs[name]
 
     # Lookup -------------------------------------------------------------------------------
 
