@@ -55,7 +55,7 @@ def prepare_inputs(tracker: Any, clip: Clip, settings: RunSettings, builder: Any
     """
     from tapkit.components.tracker import TrackInputs
     from tapkit.pipeline.stages import seed_everything
-    from tapkit.registry import SUPERVISORS
+    from tapkit.registry import RUNTIME_ARGS, SUPERVISORS
 
     supervision = None
     if tracker.needs_supervision:
@@ -67,13 +67,13 @@ def prepare_inputs(tracker: Any, clip: Clip, settings: RunSettings, builder: Any
                                      settings.preprocess_cache, progress=settings.progress)
     components: dict[str, Any] = {}
     for kind in tracker.uses:
-        if kind == "deformation":
+        runtime: dict[str, Any] = {}
+        if "num_frames" in RUNTIME_ARGS.get(kind, ()):  # a model of the clip (deformation)
             # Seeded again so that the initialisation does not depend on what reading and
             # preprocessing drew (a cached and a computed supervision init alike).
             seed_everything(settings.seed)
-            components[kind] = builder.build(kind, num_frames=clip.num_frames)
-        else:
-            components[kind] = builder.build(kind)
+            runtime["num_frames"] = clip.num_frames
+        components[kind] = builder.build(kind, **runtime)
     return TrackInputs(clip=clip, components=components, settings=settings,
                        run_dir=settings.run_dir, supervision=supervision, stage=timer.stage)
 
