@@ -14,15 +14,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from tapkit.data.config import (
-    DataConfig,
-    DemoDataConfig,
-    SparseDataConfig,
-    SurgicalMotionDataConfig,
-    TapVidDataConfig,
-    VideoDataConfig,
-    data_config_from,
-)
+from tapkit.data import config as dc
 from tapkit.data.resolution import WorkingResolution
 from tapkit.errors import DataError
 from tapkit.types import Clip
@@ -55,7 +47,7 @@ def _optional_path(path: str | None) -> Path | None:
     return resolve_path(path) if path not in (None, "") else None
 
 
-def _load_demo(cfg: DemoDataConfig, cache_dir: Path) -> Clip:
+def _load_demo(cfg: dc.DemoDataConfig, cache_dir: Path) -> Clip:
     from tapkit.data.surgicalmotion import read_surgicalmotion
     from tapkit.synthetic import SceneConfig, ensure_demo
 
@@ -92,7 +84,7 @@ def _load_demo(cfg: DemoDataConfig, cache_dir: Path) -> Clip:
     return dataclasses.replace(clip, source=f"synthetic:{sequence_folder}")
 
 
-def _load_surgicalmotion(cfg: SurgicalMotionDataConfig, cache_dir: Path) -> Clip:
+def _load_surgicalmotion(cfg: dc.SurgicalMotionDataConfig, cache_dir: Path) -> Clip:
     from tapkit.data.surgicalmotion import read_surgicalmotion
 
     return read_surgicalmotion(
@@ -107,7 +99,7 @@ def _load_surgicalmotion(cfg: SurgicalMotionDataConfig, cache_dir: Path) -> Clip
     )
 
 
-def _load_video(cfg: VideoDataConfig, cache_dir: Path) -> Clip:
+def _load_video(cfg: dc.VideoDataConfig, cache_dir: Path) -> Clip:
     from tapkit.data.frames import list_frame_files
     from tapkit.data.masks import read_masks
     from tapkit.data.queries import grid_queries, read_queries, validate_queries
@@ -149,7 +141,7 @@ def _load_video(cfg: VideoDataConfig, cache_dir: Path) -> Clip:
     return Clip(name=name, frames=frames, masks=masks, queries=queries, fps=fps, source=str(path))
 
 
-def _load_tapvid(cfg: TapVidDataConfig, cache_dir: Path) -> Clip:
+def _load_tapvid(cfg: dc.TapVidDataConfig, cache_dir: Path) -> Clip:
     from tapkit.data.tapvid import read_tapvid
 
     return read_tapvid(
@@ -162,7 +154,7 @@ def _load_tapvid(cfg: TapVidDataConfig, cache_dir: Path) -> Clip:
     )
 
 
-def _load_sparse(cfg: SparseDataConfig, cache_dir: Path) -> Clip:
+def _load_sparse(cfg: dc.SparseDataConfig, cache_dir: Path) -> Clip:
     from tapkit.data.sparse import read_sparse
 
     return read_sparse(
@@ -201,7 +193,7 @@ def load_clip(data_cfg: Any, cache_dir: str | os.PathLike = ".tapkit_cache") -> 
         ConfigError: for a bad data config (unknown kind or key, required field unset).
         DataError: for a file that cannot be used, naming it.
     """
-    cfg = data_config_from(data_cfg)
+    cfg = dc.data_config_from(data_cfg)
     return _LOADERS[cfg.kind](cfg, resolve_path(cache_dir))
 
 
@@ -209,7 +201,7 @@ def working_resolution(data_cfg: Any, clip: Clip) -> WorkingResolution:
     """The :class:`WorkingResolution` ``data.resolution`` asks for, for ``clip``."""
     resolution = (
         data_cfg.resolution
-        if isinstance(data_cfg, DataConfig)
-        else data_config_from(data_cfg).resolution
+        if isinstance(data_cfg, dc.DataConfig)
+        else dc.data_config_from(data_cfg).resolution
     )
     return WorkingResolution.for_clip(clip, resolution)

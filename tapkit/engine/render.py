@@ -84,20 +84,13 @@ def nominal_depths(
     return torch.linspace(min_depth, max_depth, num_samples, device=device, dtype=dtype)
 
 
-def sample_bins(
-    num_samples: int,
-    min_depth: float,
-    max_depth: float,
-    device: torch.device | str | None = None,
-    dtype: torch.dtype = torch.float32,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """The stratification bins: bounded by the midpoints between nominal depths, the first
-    and last clamped to the range ends.
+def sample_bins(depths: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The stratification bins of the nominal depths (:func:`nominal_depths`, float [K]):
+    bounded by the midpoints between them, the first and last clamped to the range ends.
 
     Returns:
         lower, upper: float [K] each.
     """
-    depths = nominal_depths(num_samples, min_depth, max_depth, device, dtype)
     mids = 0.5 * (depths[1:] + depths[:-1])
     lower = torch.cat([depths[:1], mids])
     upper = torch.cat([mids, depths[-1:]])
@@ -133,28 +126,22 @@ def ray_depths(
     Returns:
         float [*shape, K].
     """
+    depths = nominal_depths(num_samples, min_depth, max_depth, device, dtype)
     if not stratified:
-        depths = nominal_depths(num_samples, min_depth, max_depth, device, dtype)
         return depths.expand(*shape, num_samples)
-    lower, upper = sample_bins(num_samples, min_depth, max_depth, device, dtype)
+    lower, upper = sample_bins(depths)
     u = torch.rand(*shape, num_samples, generator=generator, device=device, dtype=dtype)
     return lower + (upper - lower) * u
 
 
-def interval_widths(
-    num_samples: int,
-    min_depth: float,
-    max_depth: float,
-    device: torch.device | str | None = None,
-    dtype: torch.dtype = torch.float32,
-) -> torch.Tensor:
-    """The width of each sample's stratification bin: float [K], summing to the range.
+def interval_widths(depths: torch.Tensor) -> torch.Tensor:
+    """The width of each nominal depth's stratification bin: float [K], summing to the range.
 
     This is delta in ``alpha = 1 - exp(-sigma delta)`` when ``alpha_uses_interval``: one
     width per sample that serves deterministic and stratified depths alike, and does not
     vanish at the last sample as the gap to the next sample would.
     """
-    lower, upper = sample_bins(num_samples, min_depth, max_depth, device, dtype)
+    lower, upper = sample_bins(depths)
     return upper - lower
 
 
@@ -267,7 +254,8 @@ def render_weights(
     """
     sigma = sigma if sigma.dtype in (torch.float32, torch.float64) else sigma.float()
     deltas = (
-        interval_widths(num_samples, min_depth, max_depth, sigma.device, sigma.dtype)
+        interval_widths(nominal_depths(num_samples, min_depth, max_depth, sigma.device,
+                                       sigma.dtype))
         if alpha_uses_interval
         else None
     )

@@ -13,14 +13,7 @@ import numpy as np
 
 from tapkit.errors import TapkitError
 from tapkit.types import Tracks
-from tapkit.viz.overlay import (
-    check_tracks,
-    draw_text,
-    draw_tracks,
-    marker_sizes,
-    text_size,
-    track_colours,
-)
+from tapkit.viz import overlay
 from tapkit.viz.video import VideoInfo, write_video
 
 log = logging.getLogger(__name__)
@@ -72,15 +65,15 @@ def side_by_side_frames(
     if not tracks_by_method:
         raise TapkitError("side-by-side video: no methods given")
     names = list(tracks_by_method)
-    checked = [check_tracks(frames, tracks_by_method[name], group) for name in names]
+    checked = [overlay.check_tracks(frames, tracks_by_method[name], group) for name in names]
     group = checked[0]
     rows, cols = grid_shape(len(names), columns)
     height, width = frames.shape[1:3]
     scale = min(1.0, max_width / float(cols * width))
     tile_w, tile_h = max(2, round(width * scale)), max(2, round(height * scale))
     scaled = {name: _scaled_tracks(tracks_by_method[name], tile_w / width) for name in names}
-    colours = track_colours(group)
-    sizes = marker_sizes(tile_h, tile_w)
+    colours = overlay.track_colours(group)
+    sizes = overlay.marker_sizes(tile_h, tile_w)
     title_size = max(12, round(min(tile_h, tile_w) / 18))
     title_h = int(2.0 * title_size)
     grid = np.full((rows * (tile_h + title_h), cols * tile_w, 3), 0, np.uint8)
@@ -93,11 +86,11 @@ def side_by_side_frames(
             row, col = divmod(index, cols)
             x, y = col * tile_w, row * (tile_h + title_h)
             grid[y : y + title_h, x : x + tile_w] = _TITLE_BACKGROUND
-            text_w, _ = text_size(name, title_size)
-            draw_text(
+            text_w, _ = overlay.text_size(name, title_size)
+            overlay.draw_text(
                 grid, name, (x + max(4, (tile_w - text_w) // 2), y + title_size // 2), title_size
             )
-            grid[y + title_h : y + title_h + tile_h, x : x + tile_w] = draw_tracks(
+            grid[y + title_h : y + title_h + tile_h, x : x + tile_w] = overlay.draw_tracks(
                 frame, scaled[name], t, colours, trail, sizes
             )
             if col > 0:  # a thin separator between tiles

@@ -37,16 +37,16 @@ class TestDepths:
         torch.testing.assert_close(d[1, 2], torch.tensor([0.0, 0.5, 1.0, 1.5, 2.0]))
 
     def test_bins(self):
-        lower, upper = R.sample_bins(5, 0.0, 2.0)
+        lower, upper = R.sample_bins(R.nominal_depths(5, 0.0, 2.0))
         torch.testing.assert_close(lower, torch.tensor([0.0, 0.25, 0.75, 1.25, 1.75]))
         torch.testing.assert_close(upper, torch.tensor([0.25, 0.75, 1.25, 1.75, 2.0]))
-        widths = R.interval_widths(5, 0.0, 2.0)
+        widths = R.interval_widths(R.nominal_depths(5, 0.0, 2.0))
         assert widths.sum().item() == pytest.approx(2.0)
 
     def test_stratified_within_bins_sorted_and_reproducible(self):
         g = torch.Generator().manual_seed(0)
         d = R.ray_depths((50, 40), 8, 0.0, 2.0, stratified=True, generator=g)
-        lower, upper = R.sample_bins(8, 0.0, 2.0)
+        lower, upper = R.sample_bins(R.nominal_depths(8, 0.0, 2.0))
         assert ((d >= lower) & (d <= upper)).all()
         assert (d[..., 1:] >= d[..., :-1]).all()
         assert d[..., 0].min() >= 0 and d[..., -1].max() <= 2
@@ -92,7 +92,7 @@ class TestCompositing:
         plain = R.render_weights(sigma, False, 4, 0.0, 2.0)
         torch.testing.assert_close(plain, R.compositing_weights(1 - torch.exp(-sigma)))
         with_delta = R.render_weights(sigma, True, 4, 0.0, 2.0)
-        delta = R.interval_widths(4, 0.0, 2.0)
+        delta = R.interval_widths(R.nominal_depths(4, 0.0, 2.0))
         torch.testing.assert_close(with_delta, R.compositing_weights(1 - torch.exp(-sigma * delta)))
         assert R.render_weights(sigma.bfloat16(), False, 4, 0.0, 2.0).dtype == torch.float32
 
