@@ -44,8 +44,9 @@ def tapkit_register_components(registry: Registry) -> None:
     Args:
         registry: call ``registry.add(kind, name, config_dataclass, "dotted.Target",
             description)`` for each component. ``kind`` is one of ``flow``, ``matcher``,
-            ``mask``, ``deformation``, ``rigidity``, ``tracker``; ``name`` is the option name
-            used on the command line (``matcher=<name>``); the config dataclass holds every
+            ``mask``, ``deformation``, ``rigidity``, ``tracker``, ``loss``; ``name`` is the
+            option name used on the command line (``matcher=<name>``; a loss term:
+            ``loss.<name>``); the config dataclass holds every
             option with its default and must have a ``name`` field defaulting to ``name``;
             the target is called as ``Target(config, **runtime_args)``.
 

@@ -101,3 +101,37 @@ def test_the_documented_contract_tests_pass(example_package):
     inherited = [name for name in dir(MatcherContract) if name.startswith("test_")]
     passed = int(re.search(r"(\d+) passed", result.stdout).group(1))
     assert passed == len(inherited) + 1, result.stdout  # the suite plus the accuracy test
+
+
+#: The "Loss terms" section's example: the one ```python block under its heading.
+LOSS_BLOCK = re.compile(r"^## Loss terms\n.*?^```python\n(.*?)^```$", re.MULTILINE | re.DOTALL)
+
+
+def test_the_documented_loss_term_runs_and_passes_the_contract(monkeypatch):
+    """The page's loss-term example, executed as written, is a term the engine can use: it
+    passes the ``loss`` kind's contract suite with its weight switched on, and registers."""
+    from dataclasses import replace
+
+    from tapkit.registry import Registry
+    from tapkit.testing.contracts import LossTermContract
+
+    match = LOSS_BLOCK.search(PAGE.read_text())
+    assert match, "docs/plugins.md lost its loss-term example"
+    import types
+
+    module = types.ModuleType("documented_term")  # dataclasses look their module up
+    monkeypatch.setitem(sys.modules, "documented_term", module)
+    exec(compile(match.group(1), "docs/plugins.md", "exec"), module.__dict__)  # noqa: S102
+    config_cls, term_cls = module.DepthSmoothConfig, module.DepthSmooth
+
+    class Contract(LossTermContract):
+        def make_component(self):
+            return term_cls(replace(config_cls(), value=1.0))
+
+    contract = Contract()
+    for name in dir(contract):
+        if name.startswith("test_"):
+            getattr(contract, name)()
+    registry = Registry()
+    registry.add("loss", "depth_smooth", config_cls, "documented_term.DepthSmooth")
+    assert registry.config_of("loss", {"name": "depth_smooth", "value": 1.0}).value == 1.0
