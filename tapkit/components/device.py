@@ -1,8 +1,10 @@
 """Choosing a component's device, and refusing devices this machine does not have.
 
-:func:`check_devices` runs before any work (reading the clip, preprocessing): a ``device`` or
-``trainer`` the machine cannot serve is one :class:`~tapkit.errors.DeviceError` up front, not a
-torch or Lightning traceback after minutes of preprocessing.
+A run resolves its ``device`` (:func:`resolve_device`, in
+:meth:`~tapkit.pipeline.settings.RunSettings.from_config`) and checks its ``trainer``
+(:func:`check_trainer`) before any work (reading the clip, preprocessing): a device the machine
+cannot serve is one :class:`~tapkit.errors.DeviceError` up front, not a torch or Lightning
+traceback after minutes of preprocessing.
 """
 
 from __future__ import annotations
@@ -116,15 +118,3 @@ def _gpu_request(devices: Any) -> int | list[int] | None:
         raise DeviceError(f"trainer.devices={devices} is not a device count or a list of "
                           "GPU indices", hint="e.g. trainer.devices=1 or trainer.devices=[0,1]"
                           ) from None
-
-
-def check_devices(cfg: Mapping[str, Any]) -> None:
-    """Check the run's ``device`` and ``trainer`` before any work is done.
-
-    Raises:
-        DeviceError: see :func:`resolve_device` and :func:`check_trainer`.
-    """
-    resolve_device(str(cfg.get("device", "auto")))
-    trainer = cfg.get("trainer")
-    if trainer is not None:
-        check_trainer(trainer)

@@ -63,7 +63,7 @@ def trainer_options(trainer: dict[str, Any], device: str, train: TrainConfig) ->
     Raises:
         ConfigError: an option Lightning's Trainer is not given by tapkit.
         DeviceError: GPUs asked for that this machine does not have (the run checks this
-            before preprocessing, :func:`~tapkit.components.device.check_devices`).
+            before preprocessing, :func:`~tapkit.components.device.check_trainer`).
     """
     from tapkit.components.device import check_trainer
 

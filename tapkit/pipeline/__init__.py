@@ -85,7 +85,7 @@ def run_pipeline(cfg: Any, host: Any, run_dir: Path | None = None,
 
     ``clip``: a clip already in memory (the Python API's arrays), used instead of reading
     ``cfg.data``; its ``queries`` win over a grid as they do for a query file."""
-    from tapkit.components.device import check_devices
+    from tapkit.components.device import check_trainer
     from tapkit.data import WorkingResolution, load_clip, write_json, write_tracks
     from tapkit.data.atomic import atomic_write_text
     from tapkit.data.export import write_tracks_csv
@@ -95,7 +95,7 @@ def run_pipeline(cfg: Any, host: Any, run_dir: Path | None = None,
 
     started = time.perf_counter()
     settings = RunSettings.from_config(cfg, host.registry, run_dir)  # before any data is read
-    check_devices(cfg)  # GPUs asked for that this machine lacks: before the clip is read
+    check_trainer(settings.trainer)  # GPUs this machine lacks: before the clip is read
     make_run_dir(settings.run_dir)
     stages.seed_everything(settings.seed)
     timer = StageTimer()

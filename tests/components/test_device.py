@@ -9,7 +9,7 @@ import pytest
 import torch
 from omegaconf import OmegaConf
 
-from tapkit.components.device import check_devices, check_trainer, resolve_device
+from tapkit.components.device import check_trainer, resolve_device
 from tapkit.errors import DeviceError
 
 
@@ -74,10 +74,18 @@ class TestCheckTrainer:
             check_trainer(OmegaConf.create({"accelerator": "gpu", "devices": devices}))
 
 
-def test_check_devices_sees_device_and_trainer(no_cuda):
-    check_devices(OmegaConf.create({"device": "auto", "trainer": {"accelerator": "cpu"}}))
+def test_the_run_checks_device_and_trainer_before_reading(no_cuda, host, tmp_path):
+    """RunSettings resolves the device, and the pipeline checks the trainer, before any data
+    is read: both are DeviceErrors naming the setting."""
+    from tapkit.pipeline import RunSettings
+
+    def settings(**top):
+        return RunSettings.from_config(OmegaConf.create({"seed": 0, "cache_dir": str(tmp_path),
+                                                         **top}), host.registry, tmp_path)
+
+    assert settings(device="auto").device == "cpu"
     with pytest.raises(DeviceError, match="device=tpu"):
-        check_devices(OmegaConf.create({"device": "tpu"}))
+        settings(device="tpu")
+    ddp = settings(device="cpu", trainer={"accelerator": "gpu", "devices": 2, "strategy": "ddp"})
     with pytest.raises(DeviceError, match="accelerator=gpu with strategy=ddp"):
-        check_devices(OmegaConf.create(
-            {"device": "cpu", "trainer": {"accelerator": "gpu", "devices": 2, "strategy": "ddp"}}))
+        check_trainer(ddp.trainer)
