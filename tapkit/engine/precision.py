@@ -23,7 +23,6 @@ table.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
@@ -96,17 +95,19 @@ def machine_key() -> str:
     the environment overrides of the CPU code path."""
     import torch
 
+    from tapkit.hashing import digest
+
     model, flags = cpu_model_and_flags()
     parts = {
         "probe": PROBE_VERSION,
         "cpu": model,
-        "flags": hashlib.sha256(flags.encode()).hexdigest()[:12],
+        "flags": digest(flags, length=12),
         "torch": torch.__version__,
         "threads": torch.get_num_threads(),
         "aten": os.environ.get("ATEN_CPU_CAPABILITY", ""),
         "onednn": os.environ.get("ONEDNN_MAX_CPU_ISA", ""),
     }
-    return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:16]
+    return digest(parts)
 
 
 def gemm_probe(size: int = 256, repeats: int = 3, budget_s: float = 2.0) -> ProbeResult:
