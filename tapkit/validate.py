@@ -236,6 +236,7 @@ def validate_run(cfg: Any, registry: Any) -> ValidConfig:
     from tapkit.rules import SEED
 
     SEED.check("seed", cfg.get("seed", 0))
+    _check_size(cfg.get("size"), registry)
     components: dict[str, Any] = {}
     for kind in BUILT_FROM_NODES:
         node = cfg.get(kind)
@@ -281,6 +282,21 @@ def validate_run(cfg: Any, registry: Any) -> ValidConfig:
         output=structured(OutputConfig, cfg.get("output"), "output"),
         trainer=trainer,
     )
+
+
+def _check_size(size: Any, registry: Any) -> None:
+    """``size`` names a row of some registered component's size table (or the default): a
+    typo would otherwise give every component its default sizes without a word."""
+    from tapkit.components.base import DEFAULT_SIZE
+
+    if size is None:
+        return
+    known = {DEFAULT_SIZE} | {name for spec in registry.specs()
+                              for name in getattr(spec.config, "SIZES", {})}
+    if str(size) not in known:
+        raise ConfigError(f"size={size!r} is not allowed: choose one of "
+                          f"{', '.join(sorted(known))}",
+                          hint="preset= sets it (preset=fast: size fast)")
 
 
 def _check_trainer(node: Any) -> dict[str, Any]:

@@ -56,3 +56,11 @@ def test_a_width_set_on_the_component_wins_over_the_size(settings_of):
     config = settings_of(["+method=omnimotion", "preset=fast", "deformation.coupling_hidden=64"]
                          ).components["deformation"]
     assert config.coupling_hidden == 64 and config.field_hidden == 128
+
+
+def test_an_unknown_size_is_an_error_not_the_default(settings_of):
+    from tapkit.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="size='fsat' is not allowed: choose one of fast, "
+                                          "paper, test"):
+        settings_of(["+method=omnimotion", "size=fsat"])

@@ -393,7 +393,7 @@ class LossTermContract(_Contract):
         assert all(isinstance(w, float) for w in weights)
         assert all(min(0.0, value) <= w <= max(0.0, value) for w in weights)
         assert weights[-1] == value  # every schedule reaches its value by the last step
-        assert term.enabled() == (value != 0.0) or not term.enabled()
+        assert value != 0.0 or not term.enabled()  # a term of weight 0 is never computed
 
     def test_sampling_and_describe(self) -> None:
         from tapkit.components.loss import TOOL_FIELDS, Sampling
