@@ -85,6 +85,9 @@ class LossTerm(ABC):
 
     def __init__(self, config: Any) -> None:
         self.config = config
+        #: The weight schedule (None: the constant ``value``), made once: weight() runs
+        #: every step.
+        self.ramp = config.ramp() if hasattr(config, "ramp") else None
 
     @property
     def name(self) -> str:
@@ -95,15 +98,14 @@ class LossTerm(ABC):
         """The weight at ``step`` (a Python float: schedules never touch the device)."""
         from tapkit.engine.schedule import weight_at
 
-        ramp = self.config.ramp() if hasattr(self.config, "ramp") else None
-        if ramp is None:
+        if self.ramp is None:
             return float(self.config.value)
-        return weight_at(ramp, step, total_steps)
+        return weight_at(self.ramp, step, total_steps)
 
     @property
     def ramped(self) -> bool:
         """The weight changes over the run (it is logged as ``weight/<name>``)."""
-        return hasattr(self.config, "ramp") and self.config.ramp() is not None
+        return self.ramp is not None
 
     def enabled(self) -> bool:
         """The term can be non-zero at some step (a weight of 0 is never computed)."""
