@@ -331,7 +331,8 @@ class LossTermContract(_Contract):
 
     ``make_component`` returns the term (``MyTerm(MyTermConfig(value=1.0))``). The inputs are
     the forward pass of a small Real-NVP model on a random batch of 2 pairs x 16 points of a
-    24 x 32 clip with tool masks and match points.
+    24 x 32 clip with tool masks and match points, with the K-means ARAP rigidity prior, so
+    every term applies; override :meth:`make_inputs` for a term that needs more.
     """
 
     num_frames = 4
@@ -347,8 +348,9 @@ class LossTermContract(_Contract):
         from tapkit.engine.config import RenderConfig
         from tapkit.engine.forward import forward_pairs
         from tapkit.engine.losses import tool_distance_field
-        from tapkit.models.config import RealNVPConfig
+        from tapkit.models.config import KMeansARAPConfig, RealNVPConfig
         from tapkit.models.realnvp import RealNVPDeformation
+        from tapkit.models.rigidity import KMeansARAP
 
         g = torch.Generator().manual_seed(0)
         torch.manual_seed(0)
@@ -370,16 +372,15 @@ class LossTermContract(_Contract):
         render = RenderConfig(samples_per_ray=4)
         model = RealNVPDeformation(RealNVPConfig().sized("test"), num_frames=self.num_frames)
         outputs = forward_pairs(model, batch, render, stratified=False)
-        return TermInputs(batch=batch, outputs=outputs, model=model, rigidity=None,
-                          render=render)
+        return TermInputs(batch=batch, outputs=outputs, model=model,
+                          rigidity=KMeansARAP(KMeansARAPConfig()), render=render)
 
     def test_scalar_finite_with_graph(self) -> None:
         import torch
 
         term = self.make_component()
         inputs = self.make_inputs()
-        if not term.applies(inputs):
-            return
+        assert term.applies(inputs), "override make_inputs() with what the term needs"
         value = term(inputs)
         assert isinstance(value, torch.Tensor) and value.ndim == 0
         assert bool(torch.isfinite(value))
