@@ -314,6 +314,42 @@ class TestMaskLosses:
         empty = L.mask_loss_distance(xy, torch.ones(1, 2), field, torch.zeros(1, 2, dtype=bool))
         assert empty.item() == 0.0
 
+    @staticmethod
+    def _blobs(seed: int, height: int = 77, width: int = 96) -> np.ndarray:
+        """A few random ellipses and bars: tool-like masks at preset=test's resolution."""
+        rng = np.random.default_rng(seed)
+        yy, xx = np.mgrid[:height, :width]
+        mask = np.zeros((height, width), bool)
+        for _ in range(rng.integers(1, 4)):
+            cy, cx = rng.uniform(0, height), rng.uniform(0, width)
+            ry, rx = rng.uniform(2, 20, 2)
+            mask |= ((yy - cy) / ry) ** 2 + ((xx - cx) / rx) ** 2 < 1
+        return mask
+
+    def test_distance_field_is_exact_so_every_process_gets_the_same_bits(self):
+        # OpenCV's precise transform differs in its last float32 bit between processes; that
+        # bit made two runs of one seed part (issue 14). exact_distance is the integer distance's
+        # square root, a function of the mask alone.
+        for seed in range(6):
+            mask = self._blobs(seed)
+            ys, xs = np.nonzero(~mask)  # the zero pixels whose distance is measured to
+            yy, xx = np.mgrid[:mask.shape[0], :mask.shape[1]]
+            squared = ((yy[..., None] - ys) ** 2 + (xx[..., None] - xs) ** 2).min(-1)
+            np.testing.assert_array_equal(L.exact_distance(mask), np.sqrt(squared.astype(float)))
+
+    def test_distance_field_bits_in_fresh_processes(self, tmp_path):
+        import subprocess
+        import sys
+
+        masks = tmp_path / "masks.npy"
+        np.save(masks, np.stack([self._blobs(seed) for seed in range(6)]))
+        code = ("import hashlib, sys, numpy as np; from tapkit.engine.losses import "
+                "tool_distance_field as f; print(hashlib.sha1(b''.join(f(m).tobytes() "
+                "for m in np.load(sys.argv[1]))).hexdigest())")
+        digests = {subprocess.run([sys.executable, "-c", code, str(masks)], capture_output=True,
+                                  text=True, check=True).stdout for _ in range(3)}
+        assert len(digests) == 1, digests
+
 
 def _batch() -> PairBatch:
     n = 4

@@ -38,6 +38,7 @@ from tapkit.engine.losses.geometry import (
 from tapkit.engine.losses.robust import gradient_loss, masked_l1
 from tapkit.engine.losses.tools import (
     REFERENCE_TOOL_THRESHOLD,
+    exact_distance,
     layer_loss,
     mask_loss_distance,
     mask_loss_reference,
@@ -46,8 +47,8 @@ from tapkit.engine.losses.tools import (
 from tapkit.engine.schedule import weight_at
 
 __all__ = [
-    "REFERENCE_TOOL_THRESHOLD", "depth_range_loss", "distortion_loss", "flow_loss", "flow_mask",
-    "gradient_loss", "layer_loss", "mask_loss_distance", "mask_loss_reference",
-    "masked_l1", "match_mask", "photometric", "query_in_frame", "scene_flow_smoothness",
-    "sphere_loss", "tool_distance_field", "weight_at",
+    "REFERENCE_TOOL_THRESHOLD", "depth_range_loss", "distortion_loss", "exact_distance",
+    "flow_loss", "flow_mask", "gradient_loss", "layer_loss", "mask_loss_distance",
+    "mask_loss_reference", "masked_l1", "match_mask", "photometric", "query_in_frame",
+    "scene_flow_smoothness", "sphere_loss", "tool_distance_field", "weight_at",
 ]

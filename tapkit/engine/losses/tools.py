@@ -47,12 +47,36 @@ def mask_loss_reference(
     return torch.where(selected, (sampled - target).square(), 0.0).sum() / count.clamp_min(1.0)
 
 
+def exact_distance(mask: np.ndarray) -> np.ndarray:
+    """The exact Euclidean distance of every pixel to the nearest zero (False) pixel of ``mask``.
+
+    OpenCV's precise transform (Felzenszwalb's algorithm, ``DIST_MASK_PRECISE``) is exact in
+    principle, but it works in float32 and its last bit differs from one process to the next
+    (measured: the same mask gave fields one ulp apart in about a third of fresh processes,
+    at one thread). That bit reaches the mask loss's gradient through ``grid_sample``, so two
+    runs of one seed parted after a few steps (issue 14). The true squared distance is an
+    integer (dx^2 + dy^2), and float32's error on it is far below 0.5 at any image size here,
+    so rounding it recovers the integer exactly and its float64 square root is the same
+    number in every process.
+
+    Args:
+        mask: bool [H, W], with at least one False pixel.
+
+    Returns:
+        float64 [H, W] (0 on False pixels).
+    """
+    import cv2
+
+    approx = cv2.distanceTransform(mask.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return np.sqrt(np.rint(approx.astype(np.float64) ** 2))
+
+
 def tool_distance_field(mask):
     """The target field of :func:`mask_loss_distance`: a signed distance to the tool edge.
 
     Convention: negative inside the tools, positive outside, 0 on the edge (half a pixel
     from the centre of a tool pixel next to a non-tool one). Distances are Euclidean
-    (``cv2.distanceTransform``, precise L2) in pixels, scaled to normalised image units,
+    (:func:`exact_distance`) in pixels, scaled to normalised image units,
     ``2 / (max(H, W) - 1)`` per pixel (a pixel step of x_n along the longer side). A mask
     without tool pixels gives the image diagonal everywhere; one with only tool pixels, minus it.
 
@@ -62,8 +86,6 @@ def tool_distance_field(mask):
     Returns:
         float32 [H, W], of the same kind (a torch tensor stays on its device).
     """
-    import cv2  # light enough, but only the data module's workers need it
-
     is_tensor = isinstance(mask, torch.Tensor)
     array = mask.detach().cpu().numpy() if is_tensor else np.asarray(mask)
     array = array.astype(bool)
@@ -73,8 +95,8 @@ def tool_distance_field(mask):
         far = math.hypot(height, width) * scale
         field = np.full((height, width), -far if array.any() else far, np.float32)
     else:
-        outside = cv2.distanceTransform((~array).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
-        inside = cv2.distanceTransform(array.astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+        outside = exact_distance(~array)
+        inside = exact_distance(array)
         field = (np.where(array, 0.5 - inside, outside - 0.5) * scale).astype(np.float32)
     if is_tensor:
         return torch.from_numpy(field).to(mask.device)
