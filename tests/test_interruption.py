@@ -1,6 +1,7 @@
 """kill -9 in the middle of training, rerun the same command: it resumes from the cache and
 the last checkpoint, and the tracks equal an uninterrupted run's (same seed, CPU). Also: the
-same seed and config give identical tracks."""
+same seed and config give identical tracks, for omnimotion and for surgmotion with its tool
+terms."""
 
 from __future__ import annotations
 
@@ -21,8 +22,14 @@ ARGS = ["+method=omnimotion", "preset=test", "flow=dis", f"train.steps={STEPS}",
         "train.checkpoint_every=5", "output.overlay=false", "progress=false"]
 
 
-def command(run_dir: Path, cache: Path) -> list[str]:
-    return [sys.executable, "-m", "tapkit", *ARGS, f"hydra.run.dir={run_dir}",
+#: SurgMotion with every tool term on (mask, K-means ARAP, layers, long-term matches): the
+#: mask loss's distance field is what once made two runs of one seed part (issue 14).
+SURGMOTION = ["+method=surgmotion", "preset=test", "flow=dis", "matcher=sift", "mask=files",
+              f"train.steps={STEPS}", "output.overlay=false", "progress=false"]
+
+
+def command(run_dir: Path, cache: Path, args: list[str] = ARGS) -> list[str]:
+    return [sys.executable, "-m", "tapkit", *args, f"hydra.run.dir={run_dir}",
             f"cache_dir={cache}"]
 
 
@@ -30,9 +37,9 @@ def env() -> dict:
     return dict(os.environ, TAPKIT_DISABLE_PLUGIN_AUTOLOAD="1", PYTHONUNBUFFERED="1")
 
 
-def run(run_dir: Path, cache: Path) -> subprocess.CompletedProcess:
-    result = subprocess.run(command(run_dir, cache), capture_output=True, text=True, env=env(),
-                            timeout=600)
+def run(run_dir: Path, cache: Path, args: list[str] = ARGS) -> subprocess.CompletedProcess:
+    result = subprocess.run(command(run_dir, cache, args), capture_output=True, text=True,
+                            env=env(), timeout=600)
     assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
     return result
 
@@ -71,3 +78,15 @@ def test_same_seed_same_tracks(tmp_path):
     first, second = tracks(tmp_path / "a"), tracks(tmp_path / "b")
     for key in first:
         np.testing.assert_array_equal(first[key], second[key], err_msg=key)
+
+
+def test_same_seed_same_tracks_for_surgmotion(tmp_path):
+    # Three processes: the distance field's last bit used to differ in about one process in
+    # three, so two runs alone would often have agreed by chance.
+    runs = [tmp_path / name for name in "abc"]
+    for run_dir in runs:
+        run(run_dir, tmp_path / f"cache-{run_dir.name}", SURGMOTION)
+    first = tracks(runs[0])
+    for other in runs[1:]:
+        for key, value in tracks(other).items():
+            np.testing.assert_array_equal(first[key], value, err_msg=f"{other.name}: {key}")
