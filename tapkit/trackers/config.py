@@ -45,6 +45,11 @@ class MFTConfig(ComponentConfig):
     #   occluded, drop far candidates landing further than this from it (null: pure MFT)
     uncertainty_threshold: float | None = None  # px: report a point occluded where the standard
     #   deviation of its chosen chain exceeds this (null: never)
+    recover_frames: int | None = None  # a chain that passed through an occlusion is reported
+    #   visible again once its steps have been visible for this many frames, and then ranks
+    #   after the clean chains and before those occluded now (null: never, MFT's)
+    fallback: str = "variance"  # no clean candidate (every chain passed through an occlusion):
+    #   the least uncertain one (variance, MFT's) or the chain from the previous frame (previous)
     batch_pairs: int = 8  # ordered pairs per flow-supervisor call
 
 

@@ -132,9 +132,8 @@ def _step(
     moved = xy + f
     b = sample_flow(flow_tr, moved)
     error = np.hypot(*(f + b).T)
-    allowed = config.occlusion_threshold + config.relative_threshold * (
-        np.hypot(*f.T) + np.hypot(*b.T)
-    )
+    magnitude = np.hypot(*f.T) + np.hypot(*b.T)
+    allowed = config.occlusion_threshold + config.relative_threshold * magnitude
     score = error / allowed
     outside = (moved[:, 0] < -0.5) | (moved[:, 0] > width - 0.5)
     outside |= (moved[:, 1] < -0.5) | (moved[:, 1] > height - 0.5)
@@ -146,11 +145,40 @@ def _step(
     return moved, error**2 + config.step_variance, score
 
 
+@dataclasses.dataclass
+class SweepState:
+    """What the sweeps read at reference frames and write at later ones, per point and frame.
+
+    Attributes:
+        xy: float32 [N, T, 2] (x, y) positions.
+        variance: float32 [N, T], the chosen chain's accumulated variance (px^2).
+        chain: float32 [N, T], the chosen chain's occlusion score accumulated as a maximum
+            over its steps (MFT's): above 1, the chain has passed through an occlusion.
+        score: float32 [N, T], the reported occlusion score (above 1 is occluded).
+        reference: int64 [N, T], the reference frame each position came from (-1: query).
+        run: int64 [N, T], frames since the chosen chain's last occluded step.
+    """
+
+    xy: np.ndarray
+    variance: np.ndarray
+    chain: np.ndarray
+    score: np.ndarray
+    reference: np.ndarray
+    run: np.ndarray
+
+    @classmethod
+    def start(cls, queries: Queries, num_frames: int) -> SweepState:
+        count = len(queries)
+        xy = np.zeros((count, num_frames, 2), np.float32)
+        xy[np.arange(count), np.asarray(queries.t, np.int64)] = queries.xy
+        zeros = np.zeros((count, num_frames), np.float32)
+        never = np.full((count, num_frames), num_frames, np.int64)  # the query: never occluded
+        return cls(xy, zeros, zeros.copy(), zeros.copy(), np.full((count, num_frames), -1), never)
+
+
 def sweep(
     query_t: np.ndarray,
-    xy: np.ndarray,
-    variance: np.ndarray,
-    score: np.ndarray,
+    state: SweepState,
     pair_flow: PairFlow,
     size: tuple[int, int],
     config: MFTConfig,
@@ -161,18 +189,17 @@ def sweep(
 
     Args:
         query_t: int [N], the query frames.
-        xy: float32 [N, T, 2] (x, y) positions; read at each query frame, written after it.
-        variance: float32 [N, T], accumulated variance (px^2), likewise.
-        score: float32 [N, T], accumulated occlusion score, likewise.
+        state: read at each query frame, written after it (in the sweep's order).
         pair_flow: the flows.
         size: (width, height).
         config: deltas, thresholds.
         step: the sweep direction.
         gray: float32 [T, H, W] grey frames in [0, 1] for the appearance check, or None.
     """
-    num_frames = xy.shape[1]
+    num_frames = state.xy.shape[1]
     deltas = sorted({int(d) for d in config.deltas})
     frames = range(num_frames) if step > 0 else range(num_frames - 1, -1, -1)
+    recover_after, fallback = config.recover_frames, config.fallback
     for t in frames:
         active = step * (t - query_t) > 0
         if not active.any():
@@ -187,9 +214,10 @@ def sweep(
         # A flow cannot point out of the image, so once the track has left the view a far
         # reference would bring it back at a wrong place in view: only the chain from the
         # previous frame may (the flow sampled at the border carries it back in).
-        previous = xy[:, t - step]
+        previous = state.xy[:, t - step]
         gone = (previous[:, 0] < -0.5) | (previous[:, 0] > size[0] - 0.5)
         gone |= (previous[:, 1] < -0.5) | (previous[:, 1] > size[1] - 0.5)
+        local_rows, local = np.zeros(0, np.int64), None
         for r in references:
             # A reference serves the points tracked there already: their query frame is r or
             # before it in the sweep's order.
@@ -200,14 +228,26 @@ def sweep(
             if len(rows) == 0:
                 continue
             moved, step_var, step_score = _step(
-                xy[rows, r], pair_flow(r, t), pair_flow(t, r), size, config,
+                state.xy[rows, r], pair_flow(r, t), pair_flow(t, r), size, config,
                 None if gray is None else (gray[r], gray[t]),
             )
-            cand_var = variance[rows, r] + step_var
-            cand_score = np.maximum(score[rows, r], step_score)
-            key = cand_var + np.where(cand_score > 1.0, _OCCLUDED_PENALTY, 0.0)
+            cand_var = state.variance[rows, r] + step_var
+            cand_chain = np.maximum(state.chain[rows, r], step_score)
+            # Frames since the chain's last occluded step: the hysteresis of the report.
+            cand_run = np.where(step_score <= 1.0, state.run[rows, r] + abs(t - r), 0)
+            if recover_after is None:
+                # MFT: a chain that passed through an occlusion stays occluded.
+                cand_score, tier = cand_chain, (cand_chain > 1.0).astype(np.float64)
+            else:
+                # A chain that passed through an occlusion ranks after the clean ones and before
+                # those hidden now, and is reported visible once its steps have been visible for
+                # recover_after frames (a chain riding an occluder passes its checks at once).
+                recovering = (cand_chain > 1.0) & (cand_run < recover_after)
+                cand_score = np.where(recovering, np.maximum(cand_chain, step_score), step_score)
+                tier = (cand_chain > 1.0) + (step_score > 1.0).astype(np.float64)
+            key = cand_var + tier * _OCCLUDED_PENALTY
             if r == t - step:
-                local_xy[rows], local_visible[rows] = moved, cand_score <= 1.0
+                local_xy[rows], local_visible[rows] = moved, cand_chain <= 1.0
             elif config.max_disagreement is not None:
                 # A far flow that is wrong alike both ways (a tool sliding along its shaft,
                 # matched to where it was) passes the cycle check; while the chain from the
@@ -217,9 +257,25 @@ def sweep(
             better = key < best_key[rows]
             chosen = rows[better]
             best_key[chosen] = key[better]
-            xy[chosen, t] = moved[better]
-            variance[chosen, t] = cand_var[better]
-            score[chosen, t] = cand_score[better]
+            state.xy[chosen, t] = moved[better]
+            state.variance[chosen, t] = cand_var[better]
+            state.chain[chosen, t] = cand_chain[better]
+            state.score[chosen, t] = cand_score[better]
+            state.reference[chosen, t] = r
+            state.run[chosen, t] = cand_run[better]
+            if r == t - step:
+                local_rows, local = rows, (moved, cand_var, cand_chain, cand_score, cand_run)
+        if fallback == "previous" and len(local_rows):
+            # No clean candidate: every chain has passed through an occlusion, so none is more
+            # trustworthy than the flow chain's own continuation from the previous frame.
+            dirty = state.chain[local_rows, t] > 1.0
+            rows = local_rows[dirty]
+            state.xy[rows, t] = local[0][dirty]
+            state.variance[rows, t] = local[1][dirty]
+            state.chain[rows, t] = local[2][dirty]
+            state.score[rows, t] = local[3][dirty]
+            state.run[rows, t] = local[4][dirty]
+            state.reference[rows, t] = t - step
 
 
 class MFTTracker(Tracker):
@@ -262,6 +318,13 @@ class MFTTracker(Tracker):
             raise ConfigError(
                 f"tracker.appearance_patch={config.appearance_patch}: must be a positive odd number"
             )
+        if config.fallback not in ("variance", "previous"):
+            raise ConfigError(f"tracker.fallback={config.fallback!r}: unknown",
+                              hint="use variance (MFT's) or previous")
+        recover = config.recover_frames
+        if recover is not None and not (isinstance(recover, int) and recover >= 1):
+            raise ConfigError(f"tracker.recover_frames={recover!r}: must be a positive integer",
+                              hint="or null: a chain through an occlusion stays occluded (MFT's)")
         threshold = config.uncertainty_threshold
         if threshold is not None and not threshold > 0:
             raise ConfigError(
@@ -334,21 +397,31 @@ class MFTTracker(Tracker):
         Returns:
             Tracks [N, T]; ``occlusion_score`` above 1 is occluded.
         """
-        count = len(queries)
-        query_t = np.asarray(queries.t, np.int64)
-        xy = np.zeros((count, num_frames, 2), np.float32)
-        variance = np.zeros((count, num_frames), np.float32)
-        score = np.zeros((count, num_frames), np.float32)
-        xy[np.arange(count), query_t] = queries.xy
-        gray = None
-        if frames is not None and self.config.appearance_threshold is not None:
-            gray = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames])
-            gray = gray.astype(np.float32) / 255.0
-        for step in (1, -1):
-            sweep(query_t, xy, variance, score, pair_flow, size, self.config, step, gray)
+        state = self.sweeps(queries, pair_flow, num_frames, size, frames)
+        xy, variance, score = state.xy, state.variance, state.score
         threshold = self.config.uncertainty_threshold
         if threshold is not None:
             # An uncertain chain scores just above 1: occluded, but ranked below a failed check.
             uncertain = np.sqrt(variance) > threshold
             score = np.where(uncertain, np.maximum(score, 1.0 + 1e-3), score).astype(np.float32)
         return Tracks(xy=xy, occluded=score > 1.0, occlusion_score=score)
+
+    def sweeps(
+        self,
+        queries: Queries,
+        pair_flow: PairFlow,
+        num_frames: int,
+        size: tuple[int, int],
+        frames: np.ndarray | None = None,
+    ) -> SweepState:
+        """Both sweeps, from the query frames forwards and backwards (arguments as
+        :meth:`track_with_flows`); the state says which reference each position came from."""
+        state = SweepState.start(queries, num_frames)
+        gray = None
+        if frames is not None and self.config.appearance_threshold is not None:
+            gray = np.stack([cv2.cvtColor(f, cv2.COLOR_RGB2GRAY) for f in frames])
+            gray = gray.astype(np.float32) / 255.0
+        query_t = np.asarray(queries.t, np.int64)
+        for step in (1, -1):
+            sweep(query_t, state, pair_flow, size, self.config, step, gray)
+        return state

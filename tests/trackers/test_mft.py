@@ -164,6 +164,86 @@ class TestKnownMotion:
         assert tracks.occluded[0].tolist() == [False, False, False, True, False]
 
 
+def false_occlusion_flows(dx: float = 3.0, far_from: int | None = None) -> FlowTable:
+    """A translation by ``dx`` px/frame whose adjacent backward flow 3 -> 2 is 10 px wrong, so
+    the step 2 -> 3 fails the cycle check although every forward flow is right. Flows more
+    than one frame apart fail their check (their backward flow is 10 px off), except, with
+    ``far_from``, those starting at or after that frame: they see no motion, alike both ways."""
+
+    def make(i: int, j: int) -> np.ndarray:
+        flow = np.float32([dx * (j - i), 0.0])
+        if abs(j - i) > 1:
+            if far_from is not None and min(i, j) >= far_from:
+                flow = np.float32([0.0, 0.0])
+            elif j < i:
+                flow = flow + np.float32([10.0, 0.0])
+        elif (i, j) == (3, 2):
+            flow = flow + np.float32([10.0, 0.0])
+        return np.broadcast_to(flow, (H, W, 2))
+
+    return FlowTable(make)
+
+
+class TestOcclusionRecovery:
+    """A false occlusion (one step failing its check, nothing far to bypass it)."""
+
+    def test_a_chain_is_reported_visible_again_after_recover_frames(self):
+        queries = Queries(t=[0], xy=[[10.0, 20.0]])
+        flows = false_occlusion_flows()
+        tracks = mft(recover_frames=4).track_with_flows(queries, flows, 12, (W, H))
+        np.testing.assert_allclose(tracks.xy[0, :, 0], 10.0 + 3.0 * np.arange(12), atol=1e-4)
+        # Occluded at 3 (the failed step), still at 4-6 (visible steps for 1-3 frames), then
+        # visible from 7, 4 frames after the failed step.
+        assert np.flatnonzero(tracks.occluded[0]).tolist() == [3, 4, 5, 6]
+
+    @pytest.mark.parametrize(
+        "overrides", [{}, {"max_disagreement": None, "appearance_threshold": None}]
+    )
+    def test_by_default_the_chain_stays_occluded_as_in_mft(self, overrides):
+        # The defaults and MFT as published (the safeguards off) keep MFT's occlusion memory.
+        queries = Queries(t=[0], xy=[[10.0, 20.0]])
+        tracks = mft(**overrides).track_with_flows(queries, false_occlusion_flows(), 12, (W, H))
+        assert np.flatnonzero(tracks.occluded[0]).tolist() == list(range(3, 12))
+        np.testing.assert_allclose(tracks.xy[0, :, 0], 10.0 + 3.0 * np.arange(12), atol=1e-4)
+
+    def test_flow_chain_reports_the_failed_step_only(self):
+        # The reference point of the comparison: flow_chain re-acquires at once.
+        flows = false_occlusion_flows()
+        forward, backward = flows.adjacent(12)
+        chained = FlowChainTracker(FlowChainConfig()).track_with_flows(
+            Queries(t=[0], xy=[[10.0, 20.0]]), forward, backward, (W, H)
+        )
+        assert np.flatnonzero(chained.occluded[0]).tolist() == [3]
+
+    def test_without_a_clean_candidate_the_previous_frame_chain_wins(self):
+        # After the false occlusion at 3 every chain is tainted; flows from frame 3 on that
+        # skip frames see no motion (wrong alike both ways), so they pass their check with
+        # less variance than the chain through the failed step, and land dx * delta behind.
+        # (With recover_frames, candidates whose own step fails rank last: the query frame's
+        # direct flows, which fail here, do not compete with those two.)
+        queries = Queries(t=[0], xy=[[10.0, 20.0]])
+        truth = 10.0 + 3.0 * np.arange(12)
+        flows = false_occlusion_flows(far_from=3)
+        by_variance = mft(fallback="variance", recover_frames=4).sweeps(queries, flows, 12, (W, H))
+        assert by_variance.reference[0, 5] == 3  # two frames of no motion: 6 px behind
+        assert abs(by_variance.xy[0, 5, 0] - (truth[5] - 6.0)) < 1e-4
+        assert np.abs(by_variance.xy[0, 5:, 0] - truth[5:]).min() >= 6.0 - 1e-4
+        previous = mft(fallback="previous", recover_frames=4).sweeps(queries, flows, 12, (W, H))
+        np.testing.assert_allclose(previous.xy[0, :, 0], truth, atol=1e-4)
+        assert previous.reference[0, 3:].tolist() == list(range(2, 11))
+
+    def test_a_clean_far_candidate_still_wins_over_the_previous_frame(self):
+        # The fallback is for the case without a clean candidate only: the occluder test's
+        # re-acquisition comes from a reference before the occlusion.
+        flows = occluder_flows()
+        for overrides in ({"fallback": "previous"}, {"fallback": "previous", "recover_frames": 2}):
+            state = mft(**overrides).sweeps(Queries(t=[0], xy=[[20.0, 20.0]]), flows, 12, (W, H))
+            assert state.reference[0, 6] not in (5, 4)
+            assert abs(state.xy[0, 6, 0] - 26.0) < 1e-4
+            # Riding the bar at 5, the chain through the occluded step 3 -> 4 passes its check.
+            assert state.score[0, 5] > 1.0
+
+
 class TestFlowPairs:
     def test_pairs_read_are_the_deltas_and_the_query_frames(self):
         num_frames = 40
@@ -199,6 +279,8 @@ class TestConfig:
             ({"max_disagreement": -1.0}, "max_disagreement"),
             ({"appearance_threshold": 1.0}, "appearance_threshold"),
             ({"appearance_patch": 4}, "appearance_patch"),
+            ({"recover_frames": 0}, "recover_frames"),
+            ({"fallback": "nearest"}, "fallback"),
         ],
     )
     def test_bad_values_name_the_key(self, overrides, key):
