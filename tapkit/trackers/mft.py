@@ -30,6 +30,15 @@ it was; a point that has left the view, matched to what is now there):
 - **out of view**: once the track has left the image, only the step from the previous frame
   continues it (a flow cannot point outside the image, so a far one could only be wrong).
 
+Two options change what MFT does once every chain has passed through an occlusion (both off
+by default, MFT's behaviour; docs/results.md measures them):
+
+- ``recover_frames``: such a chain is reported visible again once its steps have been visible
+  for that many frames (hysteresis: a chain riding an occluder passes its checks at once), and
+  ranks after the clean candidates and before those occluded now; null keeps it occluded;
+- ``fallback``: with no clean candidate, ``previous`` takes the chain from the previous frame
+  (flow_chain's answer) instead of the least uncertain one (``variance``).
+
 The tracker sweeps forwards from each query's frame to the end, then backwards to the start,
 all queries at once. Flows come from the preprocessing cache: a ``window`` schedule with
 ``deltas`` as its intervals, no chaining (the 2 sum_d (T - d) pairs with d in ``deltas``, so
@@ -132,8 +141,9 @@ def _step(
     moved = xy + f
     b = sample_flow(flow_tr, moved)
     error = np.hypot(*(f + b).T)
-    magnitude = np.hypot(*f.T) + np.hypot(*b.T)
-    allowed = config.occlusion_threshold + config.relative_threshold * magnitude
+    allowed = config.occlusion_threshold + config.relative_threshold * (
+        np.hypot(*f.T) + np.hypot(*b.T)
+    )
     score = error / allowed
     outside = (moved[:, 0] < -0.5) | (moved[:, 0] > width - 0.5)
     outside |= (moved[:, 1] < -0.5) | (moved[:, 1] > height - 0.5)
@@ -168,6 +178,7 @@ class SweepState:
 
     @classmethod
     def start(cls, queries: Queries, num_frames: int) -> SweepState:
+        """The state before the sweeps: each query at its frame, clean, never occluded."""
         count = len(queries)
         xy = np.zeros((count, num_frames, 2), np.float32)
         xy[np.arange(count), np.asarray(queries.t, np.int64)] = queries.xy
