@@ -12,7 +12,8 @@ whose weight is 0 at the step. A plugin adds a term without touching tapkit::
     def tapkit_register_components(registry):
         registry.add("loss", "smooth_depth", SmoothDepthConfig, "my_pkg.terms.SmoothDepth")
 
-and it is switched on with ``loss.smooth_depth.value=1``.
+and it is switched on with ``loss.smooth_depth.value=1``. A term that needs something
+computed once from the clip (not per step) does it in :meth:`LossTerm.prepare`.
 """
 
 from __future__ import annotations
@@ -118,6 +119,13 @@ class LossTerm(ABC):
     def applies(self, inputs: TermInputs) -> bool:
         """Whether the term can be computed on these inputs (e.g. the run has tool masks)."""
         return not self.needs_masks or inputs.batch.tool_field_j is not None
+
+    def prepare(self, supervision: Any) -> dict[str, Any] | None:
+        """Precompute, once before training, what the term needs from the clip's supervision
+        (flows, masks: :class:`~tapkit.preprocess.supervision.Supervision`), e.g. an estimate
+        every step reads. The TTO tracker calls it for every enabled term. Returns what
+        metrics.json's ``runtime.loss.<name>`` records (None: nothing); by default nothing."""
+        return None
 
     @abstractmethod
     def __call__(self, inputs: TermInputs) -> torch.Tensor:

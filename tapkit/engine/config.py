@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from tapkit.components.base import ComponentConfig
+from tapkit.tools.config import ToolMotionConfig
 
 #: Field metadata of options that do not change what is trained (not fingerprinted).
 NOT_TRAINED = {"trained": False}
@@ -199,6 +200,19 @@ class LongTermTermConfig(RampedTermConfig):
     name: str = "long_term"
     value: float = 0.0  # weight (off; SurgMotion sets 0.3)
     match_fraction: float = 0.25  # share of each pair's points taken from matches (SM: 64/256)
+
+
+@dataclass
+class ToolMotionTermConfig(RampedTermConfig):
+    """tapkit's tool-motion term (issue 13): tool points go where their instrument's estimated
+    2-D similarity motion (tapkit.tools.motion) takes them, weighted by its uncertainty."""
+
+    name: str = "tool_motion"
+    value: float = 0.0  # weight (pixels, like the flow loss; off unless a run sets it)
+    sigma_px: float = 8.0  # accumulated outline uncertainty (px) at which a target weighs 1/2
+    mask_tolerance_px: int = 2  # a target within this of its instrument's mask at j is on it
+    max_interval: int | None = None  # only pairs with |i - j| <= this (null: every pair)
+    motion: ToolMotionConfig = field(default_factory=ToolMotionConfig)  # the estimate's options
 
 
 @dataclass

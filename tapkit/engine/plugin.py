@@ -26,6 +26,8 @@ TERMS = (
     ("layers", e.LayersTermConfig, "LayersTerm", "tools in front of the tissue (depth layers)"),
     ("long_term", e.LongTermTermConfig, "LongTermTerm",
      "SurgMotion's long-term loss on long-range matches"),
+    ("tool_motion", e.ToolMotionTermConfig, "ToolMotionTerm",
+     "tool points along their instrument's estimated 2-D motion (tapkit.tools)"),
 )
 
 

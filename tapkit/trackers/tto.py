@@ -67,6 +67,7 @@ class TTOTracker(Tracker):
         s, supervision = inputs.settings, inputs.supervision
         train, render = s.train, s.render
         components = s.components
+        self._prepare_terms(inputs)
         result = fit(
             inputs.components["deformation"], inputs.components["rigidity"],
             inputs.components["loss"], supervision, inputs.clip.frames,
@@ -93,6 +94,18 @@ class TTOTracker(Tracker):
         occluded = score > self.config.occlusion_threshold
         occluded |= self._mask_occlusion(xy, queries, supervision)
         return Tracks(xy=xy, occluded=occluded, occlusion_score=score)
+
+    @staticmethod
+    def _prepare_terms(inputs: TrackInputs) -> None:
+        """Let every enabled loss term precompute from the supervision (e.g. the tool-motion
+        estimate of ``loss.tool_motion``), once, and record what each did in metrics.json's
+        ``runtime.loss``."""
+        terms = [term for term in inputs.components["loss"] if term.enabled()]
+        with inputs.stage("prepare_terms"):
+            done = {term.name: term.prepare(inputs.supervision) for term in terms}
+        done = {name: record for name, record in done.items() if record is not None}
+        if done:
+            inputs.runtime["loss"] = done
 
     def _mask_occlusion(self, xy: np.ndarray, queries: Queries, supervision: Any) -> np.ndarray:
         """bool [N, T]: what ``mask_occlusion`` adds (all False when it is off)."""

@@ -8,6 +8,7 @@ sums them (which fixes the float sum, so the same seed gives the same tracks).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 
 from tapkit.components.loss import LossTerm, Sampling, TermInputs
@@ -139,6 +140,100 @@ class LongTermTerm(LossTerm):
         b, out = inputs.batch, inputs.outputs
         return data.flow_loss(out.xy_j, b.xy_j, b.weight, data.match_mask(b, out),
                               inputs.drop_max)
+
+
+class ToolMotionTerm(LossTerm):
+    """tapkit's tool-motion term (``loss.tool_motion``, issue 13): each point on an instrument
+    in frame i is supervised with where that instrument's estimated 2-D similarity motion
+    takes it in frame j (:mod:`tapkit.engine.losses.motion`), an L1 in pixels weighted by the
+    estimate's uncertainty. The estimate is made once, in :meth:`prepare`, from the run's
+    tool masks and adjacent flows: flow RANSAC where most flow inside the mask agrees, the
+    outline alignment of the masks where it does not (blur), so the term holds where flow
+    fails. Skipped in a run without tool masks."""
+
+    needs_masks = True
+
+    def __init__(self, config) -> None:
+        from tapkit.errors import ConfigError
+
+        super().__init__(config)
+        key = f"loss.{config.name}"
+        if not float(config.sigma_px) > 0:
+            raise ConfigError(f"{key}.sigma_px={config.sigma_px} must be > 0 (pixels)",
+                              hint="the accumulated uncertainty at which a target weighs 1/2, "
+                              "e.g. 4")
+        if int(config.mask_tolerance_px) < 0:
+            raise ConfigError(f"{key}.mask_tolerance_px={config.mask_tolerance_px} must be "
+                              ">= 0 (pixels)")
+        if config.max_interval is not None and int(config.max_interval) < 1:
+            raise ConfigError(f"{key}.max_interval={config.max_interval} must be >= 1 or null",
+                              hint="null supervises every pair the sampler draws")
+        #: The estimate as tensors (:class:`~tapkit.engine.losses.motion.MotionTargets`),
+        #: set by :meth:`prepare` or :meth:`set_motion`; None: the term does not apply.
+        self.targets = None
+        self._on_device: dict[str, object] = {}
+
+    def set_motion(self, motion) -> dict:
+        """Use this :class:`~tapkit.tools.motion.ToolMotion`; returns its summary."""
+        from tapkit.engine.losses.motion import motion_targets
+        from tapkit.tools.motion import FLOW, OUTLINE
+
+        self.targets = motion_targets(motion, int(self.config.mask_tolerance_px))
+        self._on_device = {}
+        steps = [u[(s == FLOW) | (s == OUTLINE)] for u, s in
+                 zip(motion.uncertainty.values(), motion.source.values(), strict=True)]
+        steps = np.concatenate(steps) if steps else np.zeros(0)
+        return {
+            "ran": True, "instances": self.targets.num_instances,
+            "steps_from_flow": int(sum((s == FLOW).sum() for s in motion.source.values())),
+            "steps_from_outline": int(sum((s == OUTLINE).sum() for s in motion.source.values())),
+            "median_step_uncertainty_px": round(float(np.median(steps)), 3) if len(steps) else 0,
+        }
+
+    def prepare(self, supervision) -> dict:
+        """Estimate the instruments' motion from the supervision's masks and adjacent flows."""
+        import time
+
+        from tapkit.errors import DataError
+        from tapkit.tools.motion import estimate_tool_motion
+
+        masks = getattr(supervision, "masks", None)
+        if masks is None:
+            self.targets = None
+            return {"ran": False, "reason": "no tool masks (mask=none)"}
+        started = time.perf_counter()
+        num_frames = int(supervision.num_frames)
+        for i, j in ((t, t + 1) for t in range(num_frames - 1)):
+            if not (supervision.has_flow(i, j) and supervision.has_flow(j, i)):
+                raise DataError(f"loss.{self.name}: the supervision has no flow between "
+                                f"adjacent frames {i} and {j}",
+                                hint="the preprocessing's schedule must include adjacent pairs")
+        forward = np.stack([supervision.flow(t, t + 1).flow for t in range(num_frames - 1)])
+        backward = np.stack([supervision.flow(t + 1, t).flow for t in range(num_frames - 1)])
+        motion = estimate_tool_motion(np.asarray(masks, bool), forward, backward,
+                                      self.config.motion)
+        record = self.set_motion(motion)
+        record["seconds"] = round(time.perf_counter() - started, 2)
+        return record
+
+    def applies(self, inputs: TermInputs) -> bool:
+        return self.targets is not None and super().applies(inputs)
+
+    def __call__(self, inputs: TermInputs) -> torch.Tensor:
+        from tapkit.engine.losses.motion import correspondences
+
+        b, out = inputs.batch, inputs.outputs
+        device = str(b.xy_i.device)
+        if device not in self._on_device:
+            self._on_device[device] = self.targets.to(b.xy_i.device)
+        target, confidence = correspondences(self._on_device[device], b.frames_i, b.frames_j,
+                                             b.xy_i, float(self.config.sigma_px))
+        selected = confidence > 0
+        if self.config.max_interval is not None:
+            near = (b.frames_j - b.frames_i).abs() <= int(self.config.max_interval)
+            selected &= near[:, None]
+        return robust.masked_l1(out.xy_j, target, confidence, selected, normalize=True,
+                                drop_max=inputs.drop_max)
 
 
 def builtin_terms(**nodes: dict) -> list[LossTerm]:
