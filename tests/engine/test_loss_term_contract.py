@@ -8,7 +8,8 @@ from tapkit.engine.plugin import TERMS
 from tapkit.testing.contracts import LossTermContract
 
 
-@pytest.mark.parametrize("name", [name for name, *_ in TERMS])
+# tool_motion needs a prepared estimate: its contract run is in test_tool_motion_term.py.
+@pytest.mark.parametrize("name", [name for name, *_ in TERMS if name != "tool_motion"])
 class TestBuiltinTerms(LossTermContract):
     @pytest.fixture(autouse=True)
     def _term(self, name):
