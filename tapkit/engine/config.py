@@ -214,6 +214,18 @@ class ToolMotionTermConfig(RampedTermConfig):
     max_interval: int | None = None  # only pairs with |i - j| <= this (null: every pair)
     motion: ToolMotionConfig = field(default_factory=ToolMotionConfig)  # the estimate's options
 
+    def validate(self) -> None:
+        """Checked with the rest of the config, before any data is read (tapkit.validate)."""
+        if not float(self.sigma_px) > 0:
+            raise ValueError(f"sigma_px={self.sigma_px} is not allowed: it must be > 0 (px; "
+                             "the accumulated uncertainty at which a target weighs 1/2, e.g. 8)")
+        if int(self.mask_tolerance_px) < 0:
+            raise ValueError(f"mask_tolerance_px={self.mask_tolerance_px} is not allowed: it "
+                             "must be >= 0 (px)")
+        if self.max_interval is not None and int(self.max_interval) < 1:
+            raise ValueError(f"max_interval={self.max_interval} is not allowed: it must be >= 1, "
+                             "or null for every pair the sampler draws")
+
 
 @dataclass
 class TrainConfig:

@@ -191,11 +191,13 @@ def test_max_interval_limits_the_supervised_pairs():
 
 @pytest.mark.parametrize(("node", "key"), [
     ({"sigma_px": 0.0}, "loss.tool_motion.sigma_px"),
+    ({"sigma_px": -2.0}, "loss.tool_motion.sigma_px"),
     ({"mask_tolerance_px": -1}, "loss.tool_motion.mask_tolerance_px"),
     ({"max_interval": 0}, "loss.tool_motion.max_interval"),
 ])
 def test_bad_values_are_config_errors_naming_the_key(node, key):
-    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+    field = key.rsplit(".", 1)[1]
+    with pytest.raises(ConfigError, match=rf"loss\.tool_motion: {field}=.* is not allowed"):
         term(**node)
 
 
@@ -277,3 +279,22 @@ def test_a_test_preset_run_records_the_term(host, tmp_path):
     logged = (tmp_path / "run" / "logs").rglob("metrics.csv")
     header = next(iter(logged)).read_text().splitlines()[0]
     assert "loss/tool_motion" in header
+
+
+def test_a_bad_value_stops_the_run_before_any_data_is_read(host):
+    from hydra import compose, initialize_config_dir
+    from hydra.core.global_hydra import GlobalHydra
+
+    from tapkit.config import conf_dir, register_configs
+    from tapkit.validate import validate_run
+
+    register_configs(host)
+    GlobalHydra.instance().clear()
+    try:
+        with initialize_config_dir(config_dir=str(conf_dir()), version_base="1.3"):
+            cfg = compose("config", overrides=["+method=surgmotion",
+                                                "loss.tool_motion.sigma_px=0"])
+    finally:
+        GlobalHydra.instance().clear()
+    with pytest.raises(ConfigError, match=r"loss\.tool_motion: sigma_px=0"):
+        validate_run(cfg, host.registry)

@@ -154,20 +154,7 @@ class ToolMotionTerm(LossTerm):
     needs_masks = True
 
     def __init__(self, config) -> None:
-        from tapkit.errors import ConfigError
-
-        super().__init__(config)
-        key = f"loss.{config.name}"
-        if not float(config.sigma_px) > 0:
-            raise ConfigError(f"{key}.sigma_px={config.sigma_px} must be > 0 (pixels)",
-                              hint="the accumulated uncertainty at which a target weighs 1/2, "
-                              "e.g. 4")
-        if int(config.mask_tolerance_px) < 0:
-            raise ConfigError(f"{key}.mask_tolerance_px={config.mask_tolerance_px} must be "
-                              ">= 0 (pixels)")
-        if config.max_interval is not None and int(config.max_interval) < 1:
-            raise ConfigError(f"{key}.max_interval={config.max_interval} must be >= 1 or null",
-                              hint="null supervises every pair the sampler draws")
+        super().__init__(config)  # its values are checked by config.validate() (tapkit.validate)
         #: The estimate as tensors (:class:`~tapkit.engine.losses.motion.MotionTargets`),
         #: set by :meth:`prepare` or :meth:`set_motion`; None: the term does not apply.
         self.targets = None
