@@ -3,8 +3,9 @@
 Why a library object and not a registry kind: it is not swappable supervision but a
 deterministic function of two things runs already build (the mask provider and the flow
 supervisor), so a tracker that wants it makes one from its own config node
-(``tracker.motion``, :class:`~tapkit.tools.config.ToolMotionConfig`) -- ``tool_chain`` does;
-the TTO engine does not use it yet -- without a new config group in every run.
+(``tracker.motion``, :class:`~tapkit.tools.config.ToolMotionConfig`) -- ``tool_chain`` does,
+and so does SurgMotion's ``loss.tool_motion`` term (``loss.tool_motion.motion``,
+:class:`~tapkit.engine.losses.terms.ToolMotionTerm`) -- without a new config group in every run.
 
 Per frame pair and instance, the motion is the more certain of two estimates
 (:mod:`tapkit.tools.similarity`): the flow inside the mask under RANSAC when most of it agrees
