@@ -38,6 +38,13 @@ loss:
     start: 0.0
     end: 0.0
     match_fraction: 0.25  # 64 of 256 points per pair are matches, as the reference
+  # tapkit's tool-motion term (not the paper's; docs/methods.md): tool points go where their
+  # instrument's estimated 2-D motion (tapkit.tools, as +method=tool_chain) takes them.
+  # Switch it on with loss.tool_motion.value=1 (measured: docs/results.md).
+  tool_motion:
+    value: 0.0
+    start: 0.0
+    end: 0.0
   flow:
     validity: and
   flow_grad:
