@@ -40,7 +40,8 @@ loss:
     match_fraction: 0.25  # 64 of 256 points per pair are matches, as the reference
   # tapkit's tool-motion term (not the paper's; docs/methods.md): tool points go where their
   # instrument's estimated 2-D motion (tapkit.tools, as +method=tool_chain) takes them.
-  # Switch it on with loss.tool_motion.value=1 (measured: docs/results.md).
+  # Off: at preset=fast it lifted tools AJ by 16-20 but cost tissue AJ 4-5 on the two clips
+  # measured (docs/results.md). Switch it on with loss.tool_motion.value=1.
   tool_motion:
     value: 0.0
     start: 0.0
