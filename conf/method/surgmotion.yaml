@@ -38,6 +38,14 @@ loss:
     start: 0.0
     end: 0.0
     match_fraction: 0.25  # 64 of 256 points per pair are matches, as the reference
+  # tapkit's tool-motion term (not the paper's; docs/methods.md): tool points go where their
+  # instrument's estimated 2-D motion (tapkit.tools, as +method=tool_chain) takes them.
+  # Off: at preset=fast it lifted tools AJ by 16-20 but cost tissue AJ 4-5 on the two clips
+  # measured (docs/results.md). Switch it on with loss.tool_motion.value=1.
+  tool_motion:
+    value: 0.0
+    start: 0.0
+    end: 0.0
   flow:
     validity: and
   flow_grad:
