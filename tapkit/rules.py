@@ -46,10 +46,12 @@ def _device(value: object) -> bool:
 DEVICE = Rule(_device, "choose auto, cpu, cuda or cuda:N")
 
 register_rules(TrainConfig, {
-    "steps": _COUNT, "pairs_per_step": _COUNT, "points_per_pair": _COUNT,
+    "steps": at_least(1, integer=True, optional=True), "steps_per_frame": positive(),
+    "pairs_per_step": _COUNT, "points_per_pair": _COUNT,
     "lr_code": positive(), "lr_deform": positive(), "lr_field": positive(),
     "lr_decay": between(0, 1, open_low=True), "lr_decay_every": positive(),
-    "start_interval": _COUNT, "interval_growth": at_least(0),
+    "start_interval": _COUNT, "interval_growth": at_least(0, optional=True),
+    "interval_reach": between(0, 1, open_low=True),
     "adjacent_share": _SHARE, "tool_point_share": _SHARE,
     "tool_flow_max_interval": at_least(1, integer=True, optional=True),
     "match_min_score": finite(), "match_pair_share": _SHARE, "tool_match_share": _SHARE,
@@ -82,7 +84,9 @@ register_rules(RenderConfig, {
 })
 
 register_rules(PreprocessConfig, {
-    "schedule": one_of(("all", "window")), "window_intervals": each(_COUNT),
+    "schedule": one_of(("auto", "all", "window")), "window_intervals": each(_COUNT),
+    "all_pairs_max_frames": _COUNT, "match_budget_per_frame": positive(optional=True),
+    "match_max_interval": at_least(1, integer=True, optional=True),
     "max_interval": at_least(1, integer=True, optional=True), "batch_pairs": _COUNT,
     "cycle_threshold": positive(), "occlusion_factor": positive(),
     "occlusion_max_interval": _NON_NEGATIVE_INT, "appearance_min_interval": _COUNT,

@@ -15,16 +15,23 @@
 #   python -m tapkit +method=surgmotion render.samples_per_ray=16 train.steps=800 \
 #     train.interval_growth=0.04          (the previous preset: 2-3x the time)
 size: fast               # component sizes (e.g. realnvp widths: tapkit/models/config.py)
+# Long clips (docs/results.md, "Long clips"): the steps, the curriculum and the match budget
+# follow the clip's length, and preprocess.schedule=auto (the default) bounds the flow pairs
+# past 60 frames, so time grows linearly with T; the 40-frame demo keeps 600 steps, 0.055
+# and 300 matched pairs. Set train.steps / train.interval_growth / preprocess.match_budget
+# (with match_budget_per_frame=null) to fix them instead.
 preprocess:
   matcher_pairs: budget
-  match_budget: 300          # matched pairs (SIFT: ~70 ms per pair here)
+  match_budget_per_frame: 7.5   # matched pairs = 7.5 x T: 300 on the demo (SIFT ~70 ms a pair)
 train:
   seed: ${seed}              # the run seed (top-level `seed`)
-  steps: 600
+  steps: null                # = steps_per_frame x T: 600 on the 40-frame demo
+  steps_per_frame: 15
   pairs_per_step: 8
   points_per_pair: 128
   start_interval: 8
-  interval_growth: 0.055     # reaches the 40-frame demo's 39 frames at step 564
+  interval_growth: null      # reaches the longest interval with flow at 94 % of the steps:
+  #                            0.055 on the demo (39 frames at step 564), 0.017 on 100 frames
   lr_code: 0.01
   lr_deform: 0.001
   lr_field: 0.003

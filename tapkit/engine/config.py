@@ -205,7 +205,9 @@ class LongTermTermConfig(RampedTermConfig):
 class TrainConfig:
     """Optimisation and sampling (docs/reference.md §4)."""
 
-    steps: int = 100_000  # optimisation steps
+    steps: int | None = 100_000  # optimisation steps (null: round(steps_per_frame x T))
+    steps_per_frame: float = 15.0  # steps: null: steps per clip frame (preset fast: 600 on
+    #                                the 40-frame demo; every frame keeps its share of pairs)
     pairs_per_step: int = 8  # B: frame pairs per step
     points_per_pair: int = 256  # N: points per pair (flow + match points)
     lr_code: float = 1e-3  # Adam learning rate of the per-frame latent-code network
@@ -214,7 +216,11 @@ class TrainConfig:
     lr_decay: float = 0.5  # StepLR factor
     lr_decay_every: float = 0.2  # fraction of steps between decays (reference 20k of 100k)
     start_interval: int = 20  # the pair-interval curriculum starts at this max |i - j|
-    interval_growth: float = 5e-4  # ... and grows by this per step (reference 1/2000)
+    interval_growth: float | None = 5e-4  # ... and grows by this per step (reference
+    #     1/2000); null: reach the clip's longest flow interval at interval_reach x steps
+    #     (rounded to 2 significant figures: 0.055 for 600 steps on 40 frames)
+    interval_reach: float = 0.94  # interval_growth: null: the fraction of the run at which
+    #                               the curriculum reaches the longest interval with flow
     adjacent_share: float = 0.5  # weight given to each adjacent frame before renormalising
     count_map_sampling: bool = True  # favour pixels with few valid correspondences
     tool_point_share: float = 0.0  # share of each pair's flow points drawn on tool pixels
@@ -255,6 +261,45 @@ class TrainConfig:
     # DataLoader workers (the sampler is cheap: 0 keeps it in-process; batches are a pure
     # function of (seed, rank, batch index) either way)
     num_workers: int = field(default=0, metadata=NOT_TRAINED)
+
+
+    def resolved(self, num_frames: int, longest_interval: int) -> TrainConfig:
+        """This config with ``steps`` and ``interval_growth`` made explicit for a clip.
+
+        - ``steps`` null: ``max(1, round(steps_per_frame x T))``, linear in the clip, so each
+          frame is drawn as often as on the 40-frame demo (600 steps there at 15 per frame).
+        - ``interval_growth`` null: the growth that takes the curriculum from
+          ``min(start_interval, L)`` to ``L`` (the longest |i - j| that has flow: T - 1 with
+          all pairs, the window's 32 on a long clip) at ``interval_reach x steps``, rounded
+          to two significant figures (so 600 steps on 40 frames keep the 0.055 the demo was
+          tuned at); 0 when the curriculum starts at ``L``.
+
+        Explicit values are kept as they are.
+
+        Args:
+            num_frames: T.
+            longest_interval: L, the largest |i - j| among the supervision's flow pairs.
+
+        Example:
+            >>> t = TrainConfig(steps=None, interval_growth=None, start_interval=8)
+            >>> r = t.resolved(40, 39)
+            >>> r.steps, r.interval_growth
+            (600, 0.055)
+            >>> r = t.resolved(200, 32)
+            >>> r.steps, r.interval_growth
+            (3000, 0.0085)
+        """
+        from dataclasses import replace
+
+        steps = self.steps
+        if steps is None:
+            steps = max(1, int(round(self.steps_per_frame * int(num_frames))))
+        growth = self.interval_growth
+        if growth is None:
+            longest = max(1, int(longest_interval))
+            rise = longest - min(int(self.start_interval), longest)
+            growth = float(f"{rise / (self.interval_reach * steps):.2g}") if rise > 0 else 0.0
+        return replace(self, steps=int(steps), interval_growth=growth)
 
 
 @dataclass

@@ -4,7 +4,9 @@
 deformation model, an optional rigidity prior and the loss terms (registered ``loss``
 components), the supervision (flows, matches, masks: :mod:`tapkit.preprocess`) and the
 frames, and trains :class:`~tapkit.engine.module.TTOModule` with Lightning for
-``train.steps`` steps, with
+``train.steps`` steps (``null``: a number proportional to the clip's length, and
+``interval_growth: null`` a curriculum that reaches its longest interval near the end:
+:meth:`~tapkit.engine.config.TrainConfig.resolved`), with
 
 - the ``trainer`` options (accelerator / devices / strategy / precision; ``precision: auto``
   resolved by :mod:`tapkit.engine.precision`);
@@ -52,6 +54,33 @@ class FitResult:
     module: Any
     steps: int
     runtime: dict[str, Any] = field(default_factory=dict)
+    train: TrainConfig | None = None  # the options trained with (steps, curriculum resolved)
+
+
+def longest_flow_interval(supervision: Any) -> int:
+    """The largest |i - j| among the supervision's flow pairs (0 without any)."""
+    return max((abs(int(i) - int(j)) for i, j in supervision.flow_pairs()), default=0)
+
+
+def resolve_train(train: TrainConfig, supervision: Any) -> tuple[TrainConfig, dict[str, Any]]:
+    """``train`` with ``steps`` and ``interval_growth`` explicit for this clip
+    (:meth:`TrainConfig.resolved`), and the record metrics.json keeps of the choice."""
+    num_frames, longest = int(supervision.num_frames), longest_flow_interval(supervision)
+    resolved = train.resolved(num_frames, longest)
+    record = {
+        "steps": resolved.steps,
+        "steps_rule": ("explicit" if train.steps is not None
+                       else f"steps_per_frame {train.steps_per_frame:g} x {num_frames} frames"),
+        "start_interval": resolved.start_interval,
+        "interval_growth": resolved.interval_growth,
+        "interval_rule": ("explicit" if train.interval_growth is not None
+                          else f"reach {longest} at {train.interval_reach:g} of the steps"),
+        "longest_interval": longest,
+    }
+    if resolved != train:
+        log.info("train: %d steps (%s), interval growth %g (%s)", resolved.steps,
+                 record["steps_rule"], resolved.interval_growth, record["interval_rule"])
+    return resolved, record
 
 
 def trainer_options(trainer: dict[str, Any], device: str, train: TrainConfig) -> dict[str, Any]:
@@ -166,6 +195,8 @@ def fit(
     from tapkit.engine.progress import TrainProgress
     from tapkit.engine.sampling import PairSampler
 
+    # steps: null / interval_growth: null follow the clip's length (TrainConfig.resolved).
+    train, schedule_record = resolve_train(train, supervision)
     options = trainer_options(trainer or {}, device, train)
     # ``auto`` (and the trainer node's copy of it) becomes the precision this machine runs
     # fastest (tapkit.engine.precision); the resolved one is fingerprinted, since the
@@ -181,6 +212,7 @@ def fit(
     if train.tf32 and options["accelerator"] in ("gpu", "cuda"):
         torch.set_float32_matmul_precision("high")
     runtime["host_allocator"] = host_allocator(train, options["accelerator"])
+    runtime["train_schedule"] = schedule_record
 
     stamp = fingerprint({
         "train": train, "render": render, "drop_max": drop_max,
@@ -230,7 +262,8 @@ def fit(
     guard.check(trainer_, int(train.steps))
     if module.nan_skipped:
         log.warning("%d training steps were skipped for a non-finite loss", module.nan_skipped)
-    return FitResult(module=module, steps=int(trainer_.global_step), runtime=runtime)
+    return FitResult(module=module, steps=int(trainer_.global_step), runtime=runtime,
+                     train=train)
 
 
 def _checkpointing(run_dir: Path, train: TrainConfig) -> Any:

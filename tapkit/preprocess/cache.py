@@ -55,7 +55,12 @@ import numpy as np
 from tapkit.data.atomic import atomic_write_bytes
 from tapkit.hashing import digest, file_fingerprint
 from tapkit.preprocess.chain import ChainedFlow, DirectFlow
-from tapkit.preprocess.config import MATCH_FIELDS, NON_KEY_FIELDS, PreprocessConfig
+from tapkit.preprocess.config import (
+    KEY_WHEN_SET,
+    MATCH_FIELDS,
+    NON_KEY_FIELDS,
+    PreprocessConfig,
+)
 from tapkit.preprocess.integrity import reading
 from tapkit.types import Matches
 
@@ -138,11 +143,16 @@ def component_fingerprint(component: Any) -> dict[str, Any] | None:
 
 
 def _config_fields(config: PreprocessConfig, match: bool) -> dict[str, Any]:
+    if config.schedule == "auto" or config.match_budget_per_frame is not None:
+        # The key is of what is computed: resolve the length rules first.
+        raise ValueError("resolve the preprocess config for the clip before hashing it "
+                         "(tapkit.preprocess.config.resolve_for_clip)")
     values = dataclasses.asdict(config)
     return {
         k: v
         for k, v in values.items()
         if k not in NON_KEY_FIELDS and ((k in MATCH_FIELDS) == match)
+        and not (k in KEY_WHEN_SET and v is None)
     }
 
 

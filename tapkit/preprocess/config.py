@@ -2,13 +2,18 @@
 
 The defaults reproduce the reference's filtering rules (docs/reference.md §5: 3 px cycle
 check, occluded-but-reliable for intervals under 3, chaining with the RGB check < 0.3) on the
-reference's all-pairs schedule. ``schedule="window"`` is the cheaper alternative
-(docs/preprocessing.md gives the costs of both).
+reference's all-pairs schedule for short clips. ``schedule="auto"`` (the default) keeps all
+pairs up to ``all_pairs_max_frames`` frames and uses the bounded window beyond, so a long
+clip's preprocessing is linear in its length (docs/preprocessing.md gives the costs).
+
+``auto`` and ``match_budget_per_frame`` are resolved into explicit values for the clip by
+:func:`resolve_for_clip` before anything is hashed: a resolved ``auto`` config has the cache
+key of the explicit config it stands for, and an explicit schedule hashes exactly as before.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 #: Fields that only affect the matching stage. They are hashed into the matches' own cache key,
 #: so changing them (or the matcher) recomputes matches but never the flows.
@@ -16,12 +21,22 @@ MATCH_FIELDS: tuple[str, ...] = (
     "matcher_pairs",
     "min_match_interval",
     "match_budget",
+    "match_budget_per_frame",
+    "match_max_interval",
     "match_flow_check",
     "match_flow_check_px",
 )
 
-#: Fields that change nothing on disk (how the work is batched or reported).
-NON_KEY_FIELDS: tuple[str, ...] = ("batch_pairs",)
+#: Fields that change nothing on disk (how the work is batched or reported), and the rules
+#: :func:`resolve_for_clip` turns into explicit values (which are what is hashed).
+NON_KEY_FIELDS: tuple[str, ...] = ("batch_pairs", "all_pairs_max_frames", "match_budget_per_frame")
+
+#: Fields hashed only when set (not None): a config that leaves them unset keeps the key it
+#: had before they existed.
+KEY_WHEN_SET: tuple[str, ...] = ("match_max_interval",)
+
+#: The values of ``schedule``.
+SCHEDULES = ("auto", "all", "window")
 
 
 @dataclass
@@ -29,7 +44,11 @@ class PreprocessConfig:
     """Options of the cached preprocessing stage (:func:`tapkit.preprocess.preprocess`)."""
 
     # Flow pairs ---------------------------------------------------------------------------
-    schedule: str = "all"  # "all": every ordered pair i != j (reference); "window": see below
+    schedule: str = "auto"  # "all": every ordered pair i != j (reference); "window": see
+    #                         below; "auto": "all" up to all_pairs_max_frames frames, else
+    #                         "window" bounded at max(window_intervals) (linear in T)
+    all_pairs_max_frames: int = 60  # schedule=auto: longest clip that gets every pair
+    #                                 (3,540 flow calls at 60; 100 frames would take 9,900)
     window_intervals: list[int] = field(
         default_factory=lambda: [1, 2, 3, 4, 6, 8, 12, 16, 24, 32]
     )  # schedule="window": |i - j| that get direct flow (both directions); must include 1
@@ -60,20 +79,26 @@ class PreprocessConfig:
     #                             "budget": at most match_budget pairs spread over intervals
     min_match_interval: int = 2  # closest frames that get matched (adjacent ones have flow)
     match_budget: int = 400  # matcher_pairs="budget": number of ordered pairs matched
+    match_budget_per_frame: float | None = None  # set: the budget is round(this x T) instead
+    #                                              (linear in the clip; preset fast: 7.5)
+    match_max_interval: int | None = None  # largest |i - j| matched (null: T - 1). A pair
+    #           needs flow to be drawn in training, so schedule=auto sets it to the window's
+    #           max_interval on long clips: matches further apart would never be used
     match_flow_check: bool = True  # drop matches that disagree with cycle-valid flow
     match_flow_check_px: float = 8.0  # ... by more than this many pixels
 
     def __post_init__(self) -> None:
         # Validation lives with the dataclass so that a bad YAML value fails at composition.
-        if self.schedule not in ("all", "window"):
+        if self.schedule not in SCHEDULES:
             raise ValueError(
-                f"preprocess.schedule must be 'all' or 'window', got {self.schedule!r}"
+                f"preprocess.schedule must be one of {', '.join(SCHEDULES)}, got "
+                f"{self.schedule!r}"
             )
         if self.matcher_pairs not in ("all", "budget"):
             raise ValueError(
                 f"preprocess.matcher_pairs must be 'all' or 'budget', got {self.matcher_pairs!r}"
             )
-        if self.schedule == "window" and 1 not in self.window_intervals:
+        if self.schedule in ("window", "auto") and 1 not in self.window_intervals:
             raise ValueError(
                 "preprocess.window_intervals must include 1: the cycle-consistent adjacent flows "
                 "are what chaining composes"
@@ -86,3 +111,50 @@ class PreprocessConfig:
             raise ValueError(f"preprocess.batch_pairs must be >= 1, got {self.batch_pairs}")
         if self.appearance_patch < 1 or self.appearance_patch % 2 == 0:
             raise ValueError("preprocess.appearance_patch must be a positive odd number")
+        if self.all_pairs_max_frames < 1:
+            raise ValueError(
+                f"preprocess.all_pairs_max_frames must be >= 1, got {self.all_pairs_max_frames}"
+            )
+        if self.match_budget_per_frame is not None and not self.match_budget_per_frame > 0:
+            raise ValueError("preprocess.match_budget_per_frame must be > 0 (or null)")
+        if self.match_max_interval is not None and self.match_max_interval < 1:
+            raise ValueError("preprocess.match_max_interval must be >= 1 (or null)")
+
+
+def resolve_for_clip(config: PreprocessConfig, num_frames: int) -> PreprocessConfig:
+    """``config`` with its length rules made explicit for a clip of ``num_frames`` frames.
+
+    - ``schedule="auto"``: ``"all"`` when ``num_frames <= all_pairs_max_frames`` (the
+      reference's schedule; the config is otherwise unchanged); else ``"window"`` with
+      ``max_interval`` = ``max(window_intervals)`` unless set, and ``match_max_interval`` =
+      that ``max_interval`` unless set. Flow calls, stored pairs and matches are then
+      O(T x window), not O(T^2).
+    - ``match_budget_per_frame`` set: ``match_budget = max(1, round(match_budget_per_frame
+      x T))``, and the rule itself is cleared.
+
+    An explicit config without these rules comes back unchanged, so its cache key is what it
+    was. Resolving twice gives the same config.
+
+    Example:
+        >>> c = resolve_for_clip(PreprocessConfig(), 200)
+        >>> c.schedule, c.max_interval, c.match_max_interval
+        ('window', 32, 32)
+        >>> resolve_for_clip(PreprocessConfig(), 40).schedule
+        'all'
+        >>> resolve_for_clip(PreprocessConfig(match_budget_per_frame=7.5), 40).match_budget
+        300
+    """
+    changes: dict = {}
+    if config.schedule == "auto":
+        if num_frames <= config.all_pairs_max_frames:
+            changes["schedule"] = "all"
+        else:
+            longest = (int(config.max_interval) if config.max_interval is not None
+                       else max(int(d) for d in config.window_intervals))
+            changes.update(schedule="window", max_interval=longest)
+            if config.match_max_interval is None:
+                changes["match_max_interval"] = longest
+    if config.match_budget_per_frame is not None:
+        changes["match_budget"] = max(1, int(round(config.match_budget_per_frame * num_frames)))
+        changes["match_budget_per_frame"] = None
+    return replace(config, **changes) if changes else config

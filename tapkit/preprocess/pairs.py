@@ -1,7 +1,10 @@
 """Which ordered frame pairs get optical flow, and what each schedule costs.
 
 Two schedules (``preprocess.schedule``), for a clip of T frames, ``max_interval`` = M
-(default T - 1):
+(default T - 1), and ``"auto"`` (the default), which is ``"all"`` for clips of up to
+``all_pairs_max_frames`` (60) frames and ``"window"`` with M = max(window_intervals) = 32
+beyond (:func:`~tapkit.preprocess.config.resolve_for_clip`): direct calls and stored pairs
+then grow linearly in T (about 20 T and 64 T), where ``"all"`` grows as T^2:
 
 ``"all"`` (the reference, docs/reference.md §5.1)
     Direct flow for every ordered pair with 1 <= |i - j| <= M. Flow-supervisor calls:
@@ -30,7 +33,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from tapkit.preprocess.config import PreprocessConfig
+from tapkit.preprocess.config import PreprocessConfig, resolve_for_clip
 
 Pair = tuple[int, int]
 
@@ -81,7 +84,8 @@ def flow_schedule(num_frames: int, config: PreprocessConfig) -> FlowSchedule:
 
     Args:
         num_frames: T.
-        config: ``schedule``, ``window_intervals``, ``max_interval`` and ``chain`` are used.
+        config: ``schedule``, ``window_intervals``, ``max_interval`` and ``chain`` are used
+            (``schedule="auto"`` resolved for the clip first: :func:`resolve_for_clip`).
 
     Returns:
         The :class:`FlowSchedule`.
@@ -90,9 +94,13 @@ def flow_schedule(num_frames: int, config: PreprocessConfig) -> FlowSchedule:
         >>> s = flow_schedule(60, PreprocessConfig(schedule="window"))
         >>> s.flow_calls, s.stored_pairs
         (984, 3540)
-        >>> flow_schedule(60, PreprocessConfig()).flow_calls
+        >>> flow_schedule(60, PreprocessConfig()).flow_calls   # auto: all pairs up to 60 frames
         3540
+        >>> s = flow_schedule(250, PreprocessConfig())         # auto: the window, bounded at 32
+        >>> s.flow_calls, s.stored_pairs, s.max_interval
+        (4784, 14944, 32)
     """
+    config = resolve_for_clip(config, num_frames)
     longest = effective_max_interval(num_frames, config)
     if config.schedule == "all":
         intervals = set(range(1, longest + 1))
@@ -123,9 +131,10 @@ def flow_schedule(num_frames: int, config: PreprocessConfig) -> FlowSchedule:
 def flow_calls(num_frames: int, config: PreprocessConfig) -> int:
     """Number of flow-supervisor evaluations, without building the pair lists.
 
-    >>> flow_calls(250, PreprocessConfig(schedule="window")), flow_calls(250, PreprocessConfig())
+    >>> flow_calls(250, PreprocessConfig(schedule="window")), flow_calls(250, PreprocessConfig(schedule="all"))
     (4784, 62250)
     """
+    config = resolve_for_clip(config, num_frames)
     longest = effective_max_interval(num_frames, config)
     if config.schedule == "all":
         intervals = range(1, longest + 1)

@@ -31,7 +31,7 @@ from tapkit.components.matcher import Matcher
 from tapkit.errors import DataError
 from tapkit.hashing import array_hash
 from tapkit.preprocess import cache as c
-from tapkit.preprocess.config import PreprocessConfig
+from tapkit.preprocess.config import PreprocessConfig, resolve_for_clip
 from tapkit.preprocess.pairs import FlowSchedule, flow_schedule
 from tapkit.preprocess.stages import (
     chain_stage,
@@ -94,6 +94,14 @@ def preprocess(
     frames = _check_frames(clip)
     num_frames, height, width = frames.shape[:3]
     started = time.perf_counter()
+    requested = config
+    # schedule=auto and the per-frame match budget become explicit values for this clip
+    # before anything is hashed, so the key is that of the equivalent explicit config.
+    config = resolve_for_clip(config, num_frames)
+    if config != requested:
+        log.info("preprocess: schedule %s -> %s (max interval %s), match budget %d for %d "
+                 "frames", requested.schedule, config.schedule, config.max_interval,
+                 config.match_budget, num_frames)
 
     frames_hash = array_hash(frames)
     assert frames_hash is not None

@@ -88,7 +88,8 @@ class TTOTracker(Tracker):
             xy, score = self._infer(model, queries, supervision, render, inputs.device,
                                     self._query_layers(queries, supervision, render),
                                     progress=inputs.progress)
-        check_finite_tracks(xy, score, step=self.trained_steps, steps=int(train.steps),
+        trained = result.train or train  # steps resolved for the clip (steps: null)
+        check_finite_tracks(xy, score, step=self.trained_steps, steps=int(trained.steps),
                             precision=str(result.runtime["precision"]["ran"]))
         occluded = score > self.config.occlusion_threshold
         occluded |= self._mask_occlusion(xy, queries, supervision)

@@ -11,6 +11,7 @@ and every file is written atomically.
 """
 
 from tapkit.viz.compare import side_by_side_frames, write_side_by_side
+from tapkit.viz.lines import plot_scaling, render_line_plots
 from tapkit.viz.overlay import draw_tracks, overlay_frames, track_colours, write_overlay
 from tapkit.viz.plots import plot_per_video_metrics, render_per_video_metrics
 from tapkit.viz.sheet import contact_sheet, render_contact_sheet, write_png
@@ -23,8 +24,10 @@ __all__ = [
     "h264_encoder",
     "overlay_frames",
     "plot_per_video_metrics",
+    "plot_scaling",
     "read_video",
     "render_contact_sheet",
+    "render_line_plots",
     "render_per_video_metrics",
     "side_by_side_frames",
     "track_colours",

@@ -12,7 +12,7 @@ from tapkit.components.base import WeightedConfig
 from tapkit.preprocess import PreprocessConfig, preprocess
 from tapkit.preprocess import cache as c
 
-CONFIG = PreprocessConfig(batch_pairs=8, max_interval=2)
+CONFIG = PreprocessConfig(schedule="all", batch_pairs=8, max_interval=2)
 MIB = 1 << 20
 
 
