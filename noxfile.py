@@ -44,11 +44,27 @@ def plugins(session: nox.Session, plugin: str) -> None:
     session.run(PYTHON, "-m", "pytest", f"plugins/{plugin}/tests", *session.posargs)
 
 
+#: Benchmarks with a session of their own (hours at their defaults), left out of ``bench``.
+OWN_SESSION = {"bench_scaling.py"}
+
+
 @nox.session
 def bench(session: nox.Session) -> None:
-    """The performance suite: JSON under benchmarks/results/ (never timed tests)."""
+    """The performance suite: JSON under benchmarks/results/ (never timed tests). The
+    long-clip sweep is ``nox -s scaling``."""
     for script in sorted((ROOT / "benchmarks").glob("bench_*.py")):
-        session.run(PYTHON, str(script), *session.posargs)
+        if script.name not in OWN_SESSION:
+            session.run(PYTHON, str(script), *session.posargs)
+
+
+@nox.session
+def scaling(session: nox.Session) -> None:
+    """Time per stage, peak memory and AJ against clip length (40, 100, 200, 500 frames of
+    the built-in generator) for every method: benchmarks/results/scaling.json, its .png plot
+    and a markdown table (docs/results.md, "Long clips"). Hours at the defaults on 2 CPU
+    cores; arguments go to the script, e.g.
+    ``nox -s scaling -- --frames 40,100 --methods flow_chain,mft --resume``."""
+    session.run(PYTHON, str(ROOT / "benchmarks" / "bench_scaling.py"), *session.posargs)
 
 
 @nox.session

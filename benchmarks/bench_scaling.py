@@ -93,11 +93,9 @@ def run_details(run_dir: Path) -> dict[str, Any]:
     metrics = json.loads(path.read_text())
     runtime = metrics.get("runtime") or {}
     details: dict[str, Any] = {}
-    if "train_schedule" in runtime:
-        details["train_schedule"] = runtime["train_schedule"]
-    for key in ("preprocess", "supervision"):
-        if key in metrics:
-            details[key] = metrics[key]
+    for key in ("train_schedule", "supervision"):
+        if key in runtime:
+            details[key] = runtime[key]
     return details
 
 

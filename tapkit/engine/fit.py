@@ -62,6 +62,28 @@ def longest_flow_interval(supervision: Any) -> int:
     return max((abs(int(i) - int(j)) for i, j in supervision.flow_pairs()), default=0)
 
 
+def supervision_record(supervision: Any) -> dict[str, Any]:
+    """What the training was given, for metrics.json: the flow pairs (and the schedule that
+    chose them), the match pairs, and what the preprocessing call computed and how long it
+    took (near zero for a cache hit)."""
+    manifest = getattr(supervision, "manifest", None) or {}
+    record: dict[str, Any] = {
+        "frames": int(supervision.num_frames),
+        "flow_pairs": len(supervision.flow_pairs()),
+        "match_pairs": len(supervision.match_pairs()) if hasattr(supervision, "match_pairs")
+        else 0,
+    }
+    for key in ("schedule", "max_interval"):
+        if key in manifest:
+            record[key] = manifest[key]
+    for key in ("computed", "timings"):
+        value = getattr(supervision, key, None)
+        if value:
+            record[key] = {k: (round(v, 3) if isinstance(v, float) else v)
+                           for k, v in value.items()}
+    return record
+
+
 def resolve_train(train: TrainConfig, supervision: Any) -> tuple[TrainConfig, dict[str, Any]]:
     """``train`` with ``steps`` and ``interval_growth`` explicit for this clip
     (:meth:`TrainConfig.resolved`), and the record metrics.json keeps of the choice."""
@@ -213,6 +235,7 @@ def fit(
         torch.set_float32_matmul_precision("high")
     runtime["host_allocator"] = host_allocator(train, options["accelerator"])
     runtime["train_schedule"] = schedule_record
+    runtime["supervision"] = supervision_record(supervision)
 
     stamp = fingerprint({
         "train": train, "render": render, "drop_max": drop_max,

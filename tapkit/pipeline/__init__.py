@@ -142,7 +142,7 @@ def run_pipeline(cfg: Any, host: Any, run_dir: Path | None = None,
     if settings.output.overlay:
         with timer.stage("overlay"):
             outputs["overlay"] = stages.write_overlay(out, clip, tracks, queries,
-                                                      settings.output.trail)
+                                                      settings.output.trail, settings.progress)
     if settings.output.contact_sheet:
         from tapkit.viz import contact_sheet
 

@@ -138,14 +138,16 @@ def score(clip: Clip, tracks: Tracks, eval_config: Any, data: Any) -> dict[str, 
 
 
 def write_overlay(
-    run_dir: Path, clip: Clip, tracks: Tracks, queries: Queries, trail: int
+    run_dir: Path, clip: Clip, tracks: Tracks, queries: Queries, trail: int,
+    progress: bool = False,
 ) -> dict[str, Any]:
-    """``<run dir>/overlay.mp4``; its metrics.json entry."""
+    """``<run dir>/overlay.mp4`` (drawn and encoded a frame at a time, with an ETA when
+    ``progress``); its metrics.json entry."""
     from tapkit.viz import write_overlay as draw
 
     info = draw(
         run_dir / "overlay.mp4", clip.frames, tracks, queries.group, fps=clip.fps,
-        trail=int(trail),
+        trail=int(trail), progress=progress,
     )
     return {"path": "overlay.mp4", "codec": getattr(info, "codec", None)}
 

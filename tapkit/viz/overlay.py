@@ -367,8 +367,12 @@ def write_overlay(
     fps: float,
     trail: int = 10,
     codec: str = "auto",
+    progress: bool = False,
 ) -> VideoInfo:
     """Write the video with every track drawn on it (a run's ``overlay.mp4``).
+
+    Frames are drawn and encoded one at a time (a generator into the encoder), so memory
+    stays at one frame besides the clip and the tracks, whatever the length.
 
     Args:
         path: the mp4 to write, atomically.
@@ -378,10 +382,20 @@ def write_overlay(
         fps: frames per second.
         trail: trail length in frames (0: none).
         codec: ``"auto"``, ``"h264"`` or ``"mp4v"`` (see :func:`tapkit.viz.video.write_video`).
+        progress: report the frames written, with an ETA (:class:`tapkit.progress.Progress`).
 
     Returns:
         The path, codec, encoder, frame count and size written.
     """
-    info = write_video(Path(path), overlay_frames(frames, tracks, group, trail), fps, codec)
+    from tapkit.progress import Progress
+
+    def counted(drawn: Iterator[np.ndarray], bar: Progress) -> Iterator[np.ndarray]:
+        for frame in drawn:
+            yield frame
+            bar.update(1)
+
+    with Progress(int(np.shape(frames)[0]), "overlay", "frame", progress) as bar:
+        info = write_video(Path(path), counted(overlay_frames(frames, tracks, group, trail), bar),
+                           fps, codec)
     log.info("overlay written: %s (%d frames, %s)", info.path, info.frames, info.encoder)
     return info
