@@ -19,7 +19,9 @@ The JSON (``--out``, default ``benchmarks/results/scaling.json``) is rewritten a
 cell, so a long sweep interrupted keeps what it measured; ``--resume`` skips cells already in
 it. ``--report`` merges result files (later files win per cell) and prints the markdown table;
 ``--plot`` (default next to the JSON, ``.png``) draws time, memory and AJ against T with
-:func:`tapkit.viz.plot_scaling`. A failed or timed-out cell is recorded with its log's tail
+:func:`tapkit.viz.plot_scaling`. A cell run with an explicit ``train.steps=`` override (to
+time what depends on T when full training does not fit) has its AJ in parentheses in the
+table, and only its memory is plotted: its AJ and wall time are not the method's. A failed or timed-out cell is recorded with its log's tail
 and the sweep goes on; the exit status is then 1.
 """
 
@@ -116,6 +118,13 @@ def ordered_cells(runs: dict[str, Any]) -> list[dict[str, Any]]:
     return sorted(runs.values(), key=lambda r: (methods.index(r["method"]), r["frames"]))
 
 
+def short_run(cell: dict[str, Any]) -> bool:
+    """A cell trained with an explicit ``train.steps=`` override (to time the stages that
+    depend on T when full training does not fit): its AJ is not the method's."""
+    return cell.get("train_schedule") is not None and any(
+        str(a).startswith("train.steps=") for a in cell.get("command", ()))
+
+
 def markdown_table(runs: dict[str, Any]) -> str:
     """One row per cell: wall, peak memory, stage seconds, steps, AJ tools / tissue."""
     head = ["method", "frames", "wall s", "peak MiB", *[f"{s} s" for s in STAGES], "steps",
@@ -130,9 +139,11 @@ def markdown_table(runs: dict[str, Any]) -> str:
         timing = r.get("timing", {})
         steps = (r.get("train_schedule") or {}).get("steps")
         aj = [(r.get(g) or {}).get("average_jaccard") for g in ("tools", "tissue")]
+        # A short run's AJ in parentheses: the stages were timed, the method not trained.
+        form = "({:.1f})" if short_run(r) else "{:.1f}"
         cells = [r["method"], str(r["frames"]), f"{r['wall_s']:.0f}", f"{r['peak_rss_mib']:.0f}",
                  *[_seconds(timing.get(s)) for s in STAGES], "-" if steps is None else str(steps),
-                 *["-" if a is None else f"{100 * a:.1f}" for a in aj]]
+                 *["-" if a is None else form.format(100 * a) for a in aj]]
         lines.append("| " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -148,15 +159,18 @@ def plot(runs: dict[str, Any], path: Path) -> Path:
     rows = [r for r in ordered_cells(runs) if not r.get("error")]
     series: dict[str, dict[str, list[tuple[float, float]]]] = {}
     for r in rows:
-        aj = {g: (r.get(g) or {}).get("average_jaccard") for g in ("tools", "tissue")}
-        values = {"wall time (min)": r["wall_s"] / 60, "peak memory (GiB)": r["peak_rss_mib"] / 1024,
+        aj = {g: None if short_run(r) else (r.get(g) or {}).get("average_jaccard")
+              for g in ("tools", "tissue")}
+        values = {"wall time (min)": None if short_run(r) else r["wall_s"] / 60,
+                  "peak memory (GiB)": r["peak_rss_mib"] / 1024,
                   "AJ tools (%)": None if aj["tools"] is None else 100 * aj["tools"],
                   "AJ tissue (%)": None if aj["tissue"] is None else 100 * aj["tissue"]}
         for panel, value in values.items():
             if value is not None:
                 series.setdefault(panel, {}).setdefault(r["method"], []).append(
                     (float(r["frames"]), float(value)))
-    return plot_scaling(series, path, x_label="frames (T)")
+    return plot_scaling(series, path, x_label="frames (T)",
+                        title="time, peak memory and AJ against clip length")
 
 
 def main(argv: list[str] | None = None) -> int:
