@@ -7,7 +7,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import FakeSupervision
 from hydra import compose, initialize_config_dir
 from hydra.core.global_hydra import GlobalHydra
 
@@ -20,6 +19,19 @@ from tapkit.errors import ConfigError
 from tapkit.models.config import RealNVPConfig
 from tapkit.models.realnvp import RealNVPDeformation
 from tapkit.validate import validate_run
+
+
+class FakeSupervision:
+    """What resolve_train reads: the frame count and the flow pairs (up to ``max_interval``)."""
+
+    def __init__(self, num_frames: int, max_interval: int) -> None:
+        self.num_frames, self.max_interval = num_frames, max_interval
+
+    def flow_pairs(self) -> list[tuple[int, int]]:
+        t = self.num_frames
+        return [(i, j) for i in range(t) for j in range(t)
+                if i != j and abs(i - j) <= self.max_interval]
+
 
 AUTO = TrainConfig(steps=None, steps_per_frame=15, start_interval=8, interval_growth=None)
 
