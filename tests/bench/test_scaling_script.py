@@ -38,10 +38,10 @@ def test_a_quick_sweep_records_every_cell_and_the_report_merges(tmp_path):
     assert surg["supervision"]["frames"] == 9 and surg["supervision"]["schedule"] == "all"
     assert out.with_suffix(".png").is_file()
     row = next(line for line in done.stdout.splitlines() if line.startswith("| surgmotion | 9 |"))
-    assert row.endswith(")") and "(" in row  # train.steps=2: a short run, its AJ bracketed
+    assert row.rstrip(" |").endswith(")")  # train.steps=2: a short run, its AJ bracketed
     flow_row = next(line for line in done.stdout.splitlines()
                     if line.startswith("| flow_chain | 9 |"))
-    assert not flow_row.endswith(")")
+    assert not flow_row.rstrip(" |").endswith(")")
 
     # --resume measures nothing already measured; --report merges (a later file wins).
     done = run("--quick", "--methods", "flow_chain", "--frames", "6", "--out", str(out),
