@@ -4,6 +4,8 @@
 #   python -m tapkit +method=surgmotion +experiment=reference preset=paper trainer=gpu
 #   python -m tapkit +method=surgmotion +experiment=reference flow=dis matcher=sift mask=files
 # It needs rigidity=kmeans_arap (the method's default): the rigidity keys below are its options.
+preprocess:
+  schedule: all               # every ordered pair, whatever the clip's length (§5)
 deformation:
   affine_layers: 8            # the accidental 8-layer affine MLP (7.13)
 loss:
