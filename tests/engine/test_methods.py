@@ -81,7 +81,9 @@ def test_presets(composer, host):
     assert deformation(paper).coupling_hidden == 256 and deformation(paper).field_hidden == 512
     assert deformation(paper).affine_layers == 2  # the intended design; reference: 8
     fast = composer(["+method=surgmotion", *WEIGHT_FREE])  # the default preset
-    assert fast.train.steps < 5000 and deformation(fast).coupling_hidden <= 128
+    # steps: null = steps_per_frame x T (the 40-frame demo: 600)
+    assert fast.train.steps is None and fast.train.steps_per_frame * 40 < 5000
+    assert deformation(fast).coupling_hidden <= 128
     test = composer(["+method=surgmotion", *WEIGHT_FREE, "preset=test"])
     assert test.train.steps <= 30 and deformation(test).coupling_hidden <= 32
     assert test.train.seed == test.seed  # the run seed drives training

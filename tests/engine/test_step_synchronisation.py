@@ -105,8 +105,10 @@ def _step_inputs(mask_loss: str, device: str) -> tuple[TTOModule, tuple[int, Pai
         "flow_grad": _ON, "photometric": _ON, "distortion": _ON, "sphere": {"value": 1.0},
         "mask": {**_ON, "form": mask_loss}, "rigidity": _ON,
         "long_term": {**_ON, "match_fraction": 0.25}, "layers": _ON,
-        "scene_flow": {"points": 8},
+        "scene_flow": {"points": 8}, "tool_motion": _ON,
     })
+    for term in loss.terms:  # tool_motion's estimate is made once, before the steps
+        term.prepare(supervision)
     sampler = PairSampler(supervision, fake_frames(supervision), train, loss.sampling)
     batch = sampler.sample(0)
     assert batch.tool_field_j is not None and bool(batch.is_match.any())
