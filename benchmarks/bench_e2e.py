@@ -51,6 +51,7 @@ from common import (  # noqa: E402
     load_report,
     machine_info,
     print_header,
+    split_overrides,
     table,
     write_json,
 )
@@ -145,11 +146,7 @@ def log_tail(path: Path, lines: int = 30) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    extra: list[str] = []
-    if "--" in argv:
-        cut = argv.index("--")
-        argv, extra = argv[:cut], argv[cut + 1 :]
+    argv, extra = split_overrides(sys.argv[1:] if argv is None else argv)
     parser = base_parser(__doc__.split("\n")[0], "e2e.json")
     parser.add_argument("--methods", default=",".join(METHODS), help="comma-separated")
     parser.add_argument("--preset", default=None, help="preset=<name> (default: the config's)")

@@ -43,6 +43,7 @@ from common import (  # noqa: E402
     load_report,
     machine_info,
     print_header,
+    split_overrides,
     write_json,
 )
 
@@ -174,11 +175,7 @@ def plot(runs: dict[str, Any], path: Path) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    extra: list[str] = []
-    if "--" in argv:
-        cut = argv.index("--")
-        argv, extra = argv[:cut], argv[cut + 1:]
+    argv, extra = split_overrides(sys.argv[1:] if argv is None else argv)
     parser = base_parser(__doc__.split("\n")[0], "scaling.json")
     parser.add_argument("--methods", default=",".join(METHODS), help="comma-separated")
     parser.add_argument("--frames", default=None,

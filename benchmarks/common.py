@@ -299,3 +299,13 @@ def base_parser(description: str, default_out: str) -> argparse.ArgumentParser:
         "--quick", action="store_true", help="tiny sizes, seconds: checks the script runs"
     )
     return parser
+
+
+def split_overrides(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """The script's own arguments, and the tapkit overrides after a ``--`` (passed to every
+    run unchanged)."""
+    argv = list(argv)
+    if "--" not in argv:
+        return argv, []
+    cut = argv.index("--")
+    return argv[:cut], argv[cut + 1:]
