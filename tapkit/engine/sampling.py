@@ -285,6 +285,9 @@ class PairSampler:
         self.num_match_points = (
             int(round(train.points_per_pair * sampling.match_fraction)) if uses_matches else 0
         )
+        # Only the latest interval's table is kept: the curriculum's interval only grows, so
+        # older ones are never drawn from again, and a table is T x T float64 (2 MB at 500
+        # frames; one per interval would grow with T^2 times the number of intervals).
         self._prob_cache: dict[int, tuple[torch.Tensor, torch.Tensor]] = {}
 
     @staticmethod
@@ -306,7 +309,8 @@ class PairSampler:
         )
 
     def probabilities(self, max_int: int) -> tuple[torch.Tensor, torch.Tensor]:
-        """(P(j | i) float64 [T, T], P(i) float64 [T]) at interval ``max_int`` (cached)."""
+        """(P(j | i) float64 [T, T], P(i) float64 [T]) at interval ``max_int`` (the latest one
+        cached)."""
         if max_int not in self._prob_cache:
             prob_j = pair_probabilities(
                 self.stats, self.available, max_int, self.train.adjacent_share
@@ -314,7 +318,7 @@ class PairSampler:
             has = (prob_j.sum(dim=1) > 0).to(torch.float64)
             if not bool(has.any()):
                 raise ValueError(f"no frame pair with a flow within interval {max_int}")
-            self._prob_cache[max_int] = (prob_j, has / has.sum())
+            self._prob_cache = {max_int: (prob_j, has / has.sum())}
         return self._prob_cache[max_int]
 
     def sample(self, index: int) -> PairBatch:

@@ -89,6 +89,20 @@ class TestPairSampler:
             assert (interval <= sampler.interval(index)).all()
         assert sampler.interval(10_000) == fake_supervision.num_frames - 1
 
+    def test_only_the_current_intervals_table_is_kept(self, fake_supervision, test_train,
+                                                     test_loss):
+        # A T x T table per interval would grow with T^2 x intervals on a long clip.
+        sampler = _sampler(fake_supervision, test_train, test_loss)
+        seen = set()
+        for index in range(0, 10_000, 250):
+            sampler.sample(index)
+            seen.add(sampler.interval(index))
+            assert list(sampler._prob_cache) == [sampler.interval(index)]
+        assert len(seen) > 1
+        # Going back (a resumed run's first batch, a test) recomputes the same table.
+        again = _sampler(fake_supervision, test_train, test_loss)
+        assert torch.equal(sampler.sample(0).xy_i, again.sample(0).xy_i)
+
     def test_adjacent_share_of_draws(self, test_loss):
         supervision = FakeSupervision(num_frames=12)
         train = dataclasses.replace(
