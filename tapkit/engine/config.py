@@ -33,6 +33,10 @@ class Ramp:
     value: float = 1.0  # the weight once ramped up
     start: float = 0.0  # fraction of train.steps where it starts (weight 0 before)
     end: float = 0.0  # fraction of train.steps where it reaches value
+    # An initialising term: linear from value at fade_start down to 0 at fade_end (fractions
+    # of train.steps; at once when fade_end <= fade_start), 0 after. None: never fades.
+    fade_start: float | None = None
+    fade_end: float | None = None
 
 
 @dataclass
@@ -212,7 +216,14 @@ class ToolMotionTermConfig(RampedTermConfig):
     sigma_px: float = 8.0  # accumulated outline uncertainty (px) at which a target weighs 1/2
     mask_tolerance_px: int = 2  # a target within this of its instrument's mask at j is on it
     max_interval: int | None = None  # only pairs with |i - j| <= this (null: every pair)
+    # The term as an initialisation: its weight fades from value at fade_start to 0 at
+    # fade_end (fractions of train.steps; null: on to the end).
+    fade_start: float | None = None
+    fade_end: float | None = None
     motion: ToolMotionConfig = field(default_factory=ToolMotionConfig)  # the estimate's options
+
+    def ramp(self) -> Ramp | None:
+        return Ramp(self.value, self.start, self.end, self.fade_start, self.fade_end)
 
     def validate(self) -> None:
         """Checked with the rest of the config, before any data is read (tapkit.validate)."""
@@ -225,6 +236,15 @@ class ToolMotionTermConfig(RampedTermConfig):
         if self.max_interval is not None and int(self.max_interval) < 1:
             raise ValueError(f"max_interval={self.max_interval} is not allowed: it must be >= 1, "
                              "or null for every pair the sampler draws")
+        if (self.fade_start is None) != (self.fade_end is None):
+            raise ValueError(f"fade_start={self.fade_start}, fade_end={self.fade_end}: set both "
+                             "(fractions of train.steps, e.g. 0.5 and 0.7) or neither")
+        if self.fade_start is not None:
+            fade_start, fade_end = float(self.fade_start), float(self.fade_end)
+            if not (float(self.end) <= fade_start <= fade_end <= 1.0):
+                raise ValueError(
+                    f"fade_start={self.fade_start}, fade_end={self.fade_end} are not allowed: "
+                    f"they must satisfy end ({self.end}) <= fade_start <= fade_end <= 1")
 
 
 @dataclass

@@ -96,7 +96,8 @@ def weight_at(ramp: Ramp, step: int, total_steps: int) -> float:
     """A loss weight at ``step``, as the reference's ``weight_scheduler``.
 
     0 while ``step <= start * total_steps``; then linear, reaching ``value`` at
-    ``end * total_steps`` (at once when ``end <= start``), and constant after.
+    ``end * total_steps`` (at once when ``end <= start``), and constant after -- or, for a
+    ramp with ``fade_start`` / ``fade_end``, linear back down to 0 between them, 0 after.
 
     Args:
         ramp: the schedule, in fractions of ``total_steps``.
@@ -116,7 +117,16 @@ def weight_at(ramp: Ramp, step: int, total_steps: int) -> float:
     if step <= start:
         return 0.0
     if end <= start:
-        return float(ramp.value)
-    weight = ramp.value * (step - start) / (end - start)
-    low, high = min(0.0, ramp.value), max(0.0, ramp.value)
-    return float(min(max(weight, low), high))
+        weight = float(ramp.value)
+    else:
+        weight = ramp.value * (step - start) / (end - start)
+        low, high = min(0.0, ramp.value), max(0.0, ramp.value)
+        weight = float(min(max(weight, low), high))
+    if ramp.fade_start is not None and ramp.fade_end is not None:
+        fade_start = round(ramp.fade_start * total_steps, 6)
+        fade_end = round(ramp.fade_end * total_steps, 6)
+        if step >= fade_end:
+            return 0.0
+        if step > fade_start:
+            weight *= (fade_end - step) / (fade_end - fade_start)
+    return float(weight)
