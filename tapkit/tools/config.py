@@ -27,3 +27,10 @@ class ToolMotionConfig:
     keyframe_every: int = 0  # re-align directly against the key frame every this many frames (0: off)
     match_overlap: float = 0.2  # share of an instance's predicted mask a component must cover
     max_jump_fraction: float = 0.35  # farthest centroid jump (share of max(W, H)) for an identity
+    # Articulating parts (tapkit.tools.parts): a point also follows its part's residual flow.
+    parts: bool = False  # off: a point moves with its instance's similarity alone
+    part_radius_px: int = 6  # a point's part: the instance's (eroded) pixels this close to it
+    part_min_samples: int = 15  # cycle-consistent flow samples a part needs to be trusted
+    part_max_spread_px: float = 1.0  # residual flow of one rigid part agrees within this, px
+    part_max_step_px: float = 3.0  # larger residuals are flow errors: joints turn slowly per frame
+    part_needs_flow_step: bool = True  # only where the instance's own step came from the flow

@@ -23,6 +23,7 @@ import numpy as np
 from tapkit.components.tracker import Tracker, TrackInputs
 from tapkit.errors import ConfigError
 from tapkit.tools.motion import ToolMotion, estimate_tool_motion
+from tapkit.tools.parts import carry_with_parts
 from tapkit.trackers.config import ToolChainConfig
 from tapkit.trackers.flow_chain import FlowChainTracker, adjacent_flows
 from tapkit.types import Queries, Tracks
@@ -121,7 +122,13 @@ class ToolChainTracker(Tracker):
             rows = np.flatnonzero(instance == k)
             for t in np.unique(queries.t[rows]):
                 sub = rows[queries.t[rows] == t]
-                carried, present = motion.carry(int(k), int(t), queries.xy[sub])
+                if self.config.motion.parts:
+                    carried, present = carry_with_parts(
+                        motion, int(k), int(t), queries.xy[sub], forward, backward,
+                        self.config.motion,
+                    )
+                else:
+                    carried, present = motion.carry(int(k), int(t), queries.xy[sub])
                 xy[sub] = carried
                 hidden = ~present[None, :] | self._outside(carried, width, height)
                 if self.config.tool_occlusion_px >= 0:
