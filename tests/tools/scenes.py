@@ -68,3 +68,44 @@ def scene(poses: list[list[np.ndarray]], textured_flow: bool):
                 back = (apply(np.linalg.inv(step), grid) - grid).reshape(H, W, 2)
                 backward[t][visible[k, t + 1]] = back[visible[k, t + 1]]
     return visible.any(axis=0), forward, backward, visible
+
+
+# A jaw hinged at the shaft's end (local (0, 0)), pointing along +x when closed.
+_JAW = np.array([[0.0, -7.0], [24.0, -4.0], [24.0, 4.0], [0.0, 7.0]])
+
+
+def rotation(angle: float) -> np.ndarray:
+    """[3, 3] rotation about the local origin (the jaw's pivot)."""
+    return pose(angle, 0.0, 0.0)
+
+
+def articulated_scene(shaft: list[np.ndarray], jaw: list[float]):
+    """Masks and exact flows of one tool whose jaw turns about its pivot by ``jaw[t]``.
+
+    Args:
+        shaft: the shaft's [3, 3] pose in each frame; jaw: the jaw's angle to the shaft, rad.
+
+    Returns:
+        masks bool [T, H, W], forward and backward float32 [T-1, H, W, 2] (each pixel moves
+        with the part in front there: the jaw over the shaft), and the jaw's poses [T][3, 3].
+    """
+    num_frames = len(shaft)
+    jaw_poses = [s @ rotation(a) for s, a in zip(shaft, jaw)]
+    parts = [[tool_mask(s) for s in shaft], []]
+    for p in jaw_poses:
+        canvas = np.zeros((H, W), np.uint8)
+        points = np.rint(apply(p, _JAW) * 16).astype(np.int32)
+        cv2.fillPoly(canvas, [points], 1, lineType=cv2.LINE_8, shift=4)
+        parts[1].append(canvas.astype(bool))
+    masks = np.array([parts[0][t] | parts[1][t] for t in range(num_frames)])
+    ys, xs = np.mgrid[0:H, 0:W]
+    grid = np.stack([xs, ys], -1).reshape(-1, 2).astype(float)
+    forward = np.zeros((num_frames - 1, H, W, 2), np.float32)
+    backward = np.zeros_like(forward)
+    for t in range(num_frames - 1):
+        for poses, part in ((shaft, parts[0]), (jaw_poses, parts[1])):  # the jaw written last
+            step = poses[t + 1] @ np.linalg.inv(poses[t])
+            forward[t][part[t]] = (apply(step, grid) - grid).reshape(H, W, 2)[part[t]]
+            back = (apply(np.linalg.inv(step), grid) - grid).reshape(H, W, 2)
+            backward[t][part[t + 1]] = back[part[t + 1]]
+    return masks, forward, backward, jaw_poses

@@ -42,6 +42,28 @@ def test_tool_point_entering_is_carried_and_hidden_before_it_enters():
     assert tracks.occluded[1, covered].all() and not tracks.occluded[1, ~covered].any()
 
 
+def test_jaw_point_is_carried_by_its_part_with_motion_parts_on():
+    from tools.scenes import articulated_scene
+
+    shaft = [pose(0.3 + 0.01 * t, 68.0 + 2.5 * t, 40.0 + 1.0 * t) for t in range(T)]
+    masks, forward, backward, jaw = articulated_scene(shaft, [0.12 * t for t in range(T)])
+    local = np.array([[16.0, 1.0]])  # on the jaw, 16 px from its pivot
+    queries = Queries(t=[3], xy=apply(jaw[3], local))
+    truth = np.stack([apply(p, local)[0] for p in jaw])
+    errors = {}
+    for parts in (False, True):
+        config = ToolChainConfig()
+        config.motion.parts = parts
+        motion = estimate_tool_motion(masks, forward, backward, config.motion)
+        tracks = ToolChainTracker(config).track_with(queries, masks, forward, backward, motion)
+        assert not tracks.occluded.any()
+        errors[parts] = np.linalg.norm(tracks.xy[0] - truth, axis=1).max()
+        if not parts:  # off: the instance's motion, as before parts existed
+            expected, _ = motion.carry(1, 3, queries.xy)
+            np.testing.assert_array_equal(tracks.xy, expected)
+    assert errors[True] < 2.0 and errors[False] > 5.0, errors
+
+
 def test_tissue_flow_replaces_the_flow_on_tools_by_the_tissue_around_them():
     flow = np.zeros((H, W, 2), np.float32)
     flow[..., 0] = 1.5  # tissue moves right
