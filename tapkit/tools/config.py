@@ -28,6 +28,7 @@ class ToolMotionConfig:
     match_overlap: float = 0.2  # share of an instance's predicted mask a component must cover
     max_jump_fraction: float = 0.35  # farthest centroid jump (share of max(W, H)) for an identity
     # Articulating parts (tapkit.tools.parts): a point also follows its part's residual flow.
+    # Only carrying points reads these (tool_chain); the loss term's targets do not.
     parts: bool = False  # off: a point moves with its instance's similarity alone
     part_radius_px: int = 6  # a point's part: the instance's (eroded) pixels this close to it
     part_min_samples: int = 15  # cycle-consistent flow samples a part needs to be trusted
