@@ -15,6 +15,9 @@ instrument, whose silhouette the masks still give). Steps are chained into a tra
 the instance's first frame to every frame, and every ``keyframe_every`` frames the chain is
 re-aligned directly against the last key frame's mask (off by default: measured worse on the
 synthetic suite, where the silhouette changes between key frames; docs/methods.md).
+
+The estimate is one motion per instance; :func:`tapkit.tools.parts.carry_with_parts` carries
+points on articulating parts (jaws, wrist) by it plus their part's own residual flow.
 """
 
 from __future__ import annotations

@@ -143,7 +143,7 @@ def _articulation(
             continue
         src = px.astype(np.float64)
         dst = src + flow[px[:, 1], px[:, 0]]
-        back = sim._sample(check, dst)
+        back = sim.bilinear(check, dst)
         consistent = np.linalg.norm(dst + back - src, axis=1) < max(1.0, 2 * config.ransac_px)
         if consistent.sum() < config.part_min_samples:
             continue

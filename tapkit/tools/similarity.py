@@ -73,7 +73,7 @@ def truncated(distance: np.ndarray, truncate: float) -> tuple[np.ndarray, np.nda
     return dist, np.stack([gx, gy], axis=-1).astype(np.float32)
 
 
-def _sample(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
+def bilinear(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
     """Bilinear lookup of [H, W] or [H, W, C] at [N, 2] (x, y), border-clamped."""
     height, width = field.shape[:2]
     x = np.clip(xy[:, 0], 0, width - 1.001)
@@ -85,6 +85,9 @@ def _sample(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
     top = field[y0, x0] * (1 - wx) + field[y0, x0 + 1] * wx
     bottom = field[y0 + 1, x0] * (1 - wx) + field[y0 + 1, x0 + 1] * wx
     return top * (1 - wy) + bottom * wy
+
+
+_sample = bilinear
 
 
 def _inside(xy: np.ndarray, size: tuple[int, int], margin: float) -> np.ndarray:

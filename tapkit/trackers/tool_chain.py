@@ -5,7 +5,9 @@ mask at its query frame) moves with that instrument's 2-D similarity motion
 (:func:`tapkit.tools.motion.estimate_tool_motion`), forwards and backwards in time, so a point
 that enters at the border or is smeared by blur is carried by the whole instrument's motion
 and not by the texture at its pixel. It is occluded where its instrument is absent, where it
-leaves the frame, or where it falls off its instrument's mask (hidden by another one).
+leaves the frame, or where it falls off its instrument's mask (hidden by another one). With
+``motion.parts`` on, a point on the mask also follows its part's residual flow where that is
+reliable (:mod:`tapkit.tools.parts`), so a jaw or wrist point keeps up with the articulation.
 
 A query on tissue is carried by the flow chain (:mod:`tapkit.trackers.flow_chain`), with the
 flow under the instruments replaced by the tissue flow around them: under a tool, the flow is
