@@ -134,24 +134,28 @@ def _articulation(
     r = config.part_radius_px
     offsets = np.stack(np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)), -1).reshape(-1, 2)
     offsets = offsets[(offsets**2).sum(1) <= r * r]
+    # All points at once: [N, K] samples of each point's disc, NaN where a sample is not the
+    # part's (off the frame, off the eroded mask, or failing the cycle check).
+    px = np.rint(xy).astype(np.int64)[:, None] + offsets[None]
+    inside = (px[..., 0] >= 0) & (px[..., 0] < width) & (px[..., 1] >= 0) & (px[..., 1] < height)
+    px = np.where(inside[..., None], px, 0)
+    valid = inside & mask[px[..., 1], px[..., 0]]
+    src = px.reshape(-1, 2).astype(np.float64)
+    dst = src + flow[px[..., 1], px[..., 0]].reshape(-1, 2)
+    back = sim.bilinear(check, dst)
+    cycle = np.linalg.norm(dst + back - src, axis=1) < max(1.0, 2 * config.ransac_px)
+    valid &= cycle.reshape(valid.shape)
+    residual = (dst - sim.apply(step, src)).reshape(*valid.shape, 2)
+    residual = np.where(valid[..., None], residual, np.nan)
+    enough = valid.sum(1) >= config.part_min_samples
     out = np.zeros_like(xy)
-    for n, point in enumerate(xy):
-        px = np.rint(point).astype(np.int64) + offsets
-        px = px[(px[:, 0] >= 0) & (px[:, 0] < width) & (px[:, 1] >= 0) & (px[:, 1] < height)]
-        px = px[mask[px[:, 1], px[:, 0]]]
-        if len(px) < config.part_min_samples:
-            continue
-        src = px.astype(np.float64)
-        dst = src + flow[px[:, 1], px[:, 0]]
-        back = sim.bilinear(check, dst)
-        consistent = np.linalg.norm(dst + back - src, axis=1) < max(1.0, 2 * config.ransac_px)
-        if consistent.sum() < config.part_min_samples:
-            continue
-        residual = dst[consistent] - sim.apply(step, src[consistent])
-        median = np.median(residual, axis=0)
-        spread = np.median(np.linalg.norm(residual - median, axis=1))
-        if spread <= config.part_max_spread_px and (
-            np.linalg.norm(median) <= config.part_max_step_px
-        ):
-            out[n] = median
+    if not enough.any():
+        return out
+    residual = residual[enough]
+    median = np.nanmedian(residual, axis=1)
+    spread = np.nanmedian(np.linalg.norm(residual - median[:, None], axis=-1), axis=1)
+    keep = (spread <= config.part_max_spread_px) & (
+        np.linalg.norm(median, axis=1) <= config.part_max_step_px
+    )
+    out[np.flatnonzero(enough)[keep]] = median[keep]
     return out
