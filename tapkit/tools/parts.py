@@ -10,16 +10,19 @@ is. That step is taken only where the part's flow is reliable and says something
 - enough forward-backward consistent samples of the part (``part_min_samples``), whose
   residuals agree (a median absolute deviation within ``part_max_spread_px``: one rigid part,
   not a mix of a jaw and the tissue or the other jaw) -- blur and the tool's edge fail this;
-- the instance's own step came from the flow (:data:`~tapkit.tools.motion.FLOW`), where the
-  instance option asks for it: when the outline had to be used, the flow inside the mask was
-  found wrong for the instrument as a whole, and is not trusted for a piece of it either;
+- the instance's own step came from the flow (:data:`~tapkit.tools.motion.FLOW`; unless
+  ``part_needs_flow_step`` is off): when the outline had to be used, the flow inside the mask
+  was found wrong for the instrument as a whole, and is not trusted for a piece of it either
+  (off, the synthetic suite's tools AJ falls from 24 to 6);
 - a median residual of at most ``part_max_step_px``: a joint turns a few px per frame at
   most, and a larger residual that still agrees is the flow wrong over the part (seen on the
   synthetic suite as 12 px coherent residuals on a shaft while the instance's fit was right).
 
 Elsewhere the point takes the instance's step, so the articulation reached so far is held
 (the part moves rigidly with the instrument) -- which is today's behaviour from the query
-frame on when the part's flow is never reliable.
+frame on when the part's flow is never reliable. The same residual also corrects a rigid
+(shaft) point where the instance's similarity is off around it; on the synthetic suite that is
+as much of the gain as the jaws are, whose DIS flow is itself ~1 px per frame off.
 """
 
 from __future__ import annotations
