@@ -13,7 +13,7 @@ is. That step is taken only where the part's flow is reliable and says something
 - the instance's own step came from the flow (:data:`~tapkit.tools.motion.FLOW`; unless
   ``part_needs_flow_step`` is off): when the outline had to be used, the flow inside the mask
   was found wrong for the instrument as a whole, and is not trusted for a piece of it either
-  (off, the synthetic suite's tools AJ falls from 24 to 6);
+  (without this check, tools AJ on four synthetic clips was 5.7, against 24.1 without parts);
 - a median residual of at most ``part_max_step_px``: a joint turns a few px per frame at
   most, and a larger residual that still agrees is the flow wrong over the part (seen on the
   synthetic suite as 12 px coherent residuals on a shaft while the instance's fit was right).
