@@ -5,7 +5,9 @@ mask at its query frame) moves with that instrument's 2-D similarity motion
 (:func:`tapkit.tools.motion.estimate_tool_motion`), forwards and backwards in time, so a point
 that enters at the border or is smeared by blur is carried by the whole instrument's motion
 and not by the texture at its pixel. It is occluded where its instrument is absent, where it
-leaves the frame, or where it falls off its instrument's mask (hidden by another one).
+leaves the frame, or where it falls off its instrument's mask (hidden by another one). With
+``motion.parts`` on, a point on the mask also follows its part's residual flow where that is
+reliable (:mod:`tapkit.tools.parts`), so a jaw or wrist point keeps up with the articulation.
 
 A query on tissue is carried by the flow chain (:mod:`tapkit.trackers.flow_chain`), with the
 flow under the instruments replaced by the tissue flow around them: under a tool, the flow is
@@ -23,6 +25,7 @@ import numpy as np
 from tapkit.components.tracker import Tracker, TrackInputs
 from tapkit.errors import ConfigError
 from tapkit.tools.motion import ToolMotion, estimate_tool_motion
+from tapkit.tools.parts import carry_with_parts
 from tapkit.trackers.config import ToolChainConfig
 from tapkit.trackers.flow_chain import FlowChainTracker, adjacent_flows
 from tapkit.types import Queries, Tracks
@@ -121,7 +124,13 @@ class ToolChainTracker(Tracker):
             rows = np.flatnonzero(instance == k)
             for t in np.unique(queries.t[rows]):
                 sub = rows[queries.t[rows] == t]
-                carried, present = motion.carry(int(k), int(t), queries.xy[sub])
+                if self.config.motion.parts:
+                    carried, present = carry_with_parts(
+                        motion, int(k), int(t), queries.xy[sub], forward, backward,
+                        self.config.motion,
+                    )
+                else:
+                    carried, present = motion.carry(int(k), int(t), queries.xy[sub])
                 xy[sub] = carried
                 hidden = ~present[None, :] | self._outside(carried, width, height)
                 if self.config.tool_occlusion_px >= 0:
