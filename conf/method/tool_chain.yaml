@@ -2,7 +2,7 @@
 # Tool chain (issue 13): points on instruments carried by each instrument's 2-D similarity
 # motion, estimated from the tool masks (outline alignment) and the flow inside them (RANSAC),
 # plus, on articulating parts (jaws, wrist), the part's own residual flow where it is reliable
-# (tracker.motion.parts=true; off by default: one similarity per instrument);
+# (tracker.motion.parts, on by default; false: one similarity per instrument);
 # tissue points by chained flow with the flow under the tools filled from the tissue around
 # them; occlusion from the masks (tools in front of tissue). Training-free, weight-free.
 #   python -m tapkit +method=tool_chain                      (the demo, with its masks)

@@ -79,7 +79,9 @@ class ToolChainConfig(ComponentConfig):
     flow chain on tissue-only flow, occlusion from the tool masks' depth order (issue 13)."""
 
     name: str = "tool_chain"
-    motion: ToolMotionConfig = field(default_factory=ToolMotionConfig)  # the tool-motion estimate
+    # The tool-motion estimate; articulating parts on (tapkit.tools.parts): tools AJ 24.1 ->
+    # 27.8 on the 4 dev clips, 26.2 -> 28.4 on 6 held-out ones, tissue identical (docs/results.md).
+    motion: ToolMotionConfig = field(default_factory=lambda: ToolMotionConfig(parts=True))
     query_radius_px: int = 2  # a query this close to an instance's mask is on that instrument
     tool_occlusion_px: int = 2  # a tool point off its instance's mask grown by this is hidden (-1: off)
     tissue_occlusion_px: int = 1  # a tissue point on the tool mask shrunk by this is hidden
