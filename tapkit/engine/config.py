@@ -237,13 +237,14 @@ class ToolMotionTermConfig(RampedTermConfig):
             raise ValueError(f"max_interval={self.max_interval} is not allowed: it must be >= 1, "
                              "or null for every pair the sampler draws")
         if (self.fade_start is None) != (self.fade_end is None):
-            raise ValueError(f"fade_start={self.fade_start}, fade_end={self.fade_end}: set both "
-                             "(fractions of train.steps, e.g. 0.5 and 0.7) or neither")
+            raise ValueError(f"fade_start={self.fade_start}, fade_end={self.fade_end} is not "
+                             "allowed: set both (fractions of train.steps, e.g. 0.5 and 0.7) "
+                             "or neither")
         if self.fade_start is not None:
             fade_start, fade_end = float(self.fade_start), float(self.fade_end)
             if not (float(self.end) <= fade_start <= fade_end <= 1.0):
                 raise ValueError(
-                    f"fade_start={self.fade_start}, fade_end={self.fade_end} are not allowed: "
+                    f"fade_start={self.fade_start}, fade_end={self.fade_end} is not allowed: "
                     f"they must satisfy end ({self.end}) <= fade_start <= fade_end <= 1")
 
 

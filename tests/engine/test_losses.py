@@ -31,6 +31,18 @@ class TestWeightAt:
         assert L.weight_at(mask, 20_000, total) == 0.0
         assert L.weight_at(mask, 20_001, total) == 1.0
 
+    def test_a_fading_ramp_goes_back_to_zero(self):
+        # The tool-motion term as an initialisation: full weight, then linear down to 0.
+        fade = Ramp(2.0, 0.0, 0.1, 0.5, 0.7)
+        assert L.weight_at(fade, 5, 100) == pytest.approx(1.0)
+        assert L.weight_at(fade, 50, 100) == 2.0
+        assert L.weight_at(fade, 60, 100) == pytest.approx(1.0)
+        assert L.weight_at(fade, 70, 100) == 0.0
+        assert L.weight_at(fade, 99, 100) == 0.0
+        assert L.weight_at(Ramp(2.0, 0.0, 0.0, 0.5, 0.5), 51, 100) == 0.0  # a step down
+        # Without a fade the schedule is the reference's, to the end.
+        assert L.weight_at(Ramp(2.0, 0.0, 0.1), 99, 100) == 2.0
+
     def test_matches_weight_scheduler_everywhere(self):
         def weight_scheduler(step, start, slope, lo, hi):  # the reference's
             w = 0.0 if step <= start else slope * (step - start)

@@ -194,6 +194,10 @@ def test_max_interval_limits_the_supervised_pairs():
     ({"sigma_px": -2.0}, "loss.tool_motion.sigma_px"),
     ({"mask_tolerance_px": -1}, "loss.tool_motion.mask_tolerance_px"),
     ({"max_interval": 0}, "loss.tool_motion.max_interval"),
+    ({"fade_start": 0.5}, "loss.tool_motion.fade_start"),
+    ({"fade_start": 0.7, "fade_end": 0.5}, "loss.tool_motion.fade_start"),
+    ({"fade_start": 0.5, "fade_end": 1.5}, "loss.tool_motion.fade_start"),
+    ({"end": 0.6, "fade_start": 0.5, "fade_end": 0.7}, "loss.tool_motion.fade_start"),
 ])
 def test_bad_values_are_config_errors_naming_the_key(node, key):
     field = key.rsplit(".", 1)[1]
