@@ -33,10 +33,9 @@ class Ramp:
     value: float = 1.0  # the weight once ramped up
     start: float = 0.0  # fraction of train.steps where it starts (weight 0 before)
     end: float = 0.0  # fraction of train.steps where it reaches value
-    # An initialising term: linear from value at fade_start down to 0 at fade_end (fractions
-    # of train.steps; at once when fade_end <= fade_start), 0 after. None: never fades.
-    fade_start: float | None = None
-    fade_end: float | None = None
+    # An initialising term: linear from value at fade_start down to 0 at fade_end, 0 after.
+    fade_start: float | None = None  # fraction of train.steps where it fades (None: never)
+    fade_end: float | None = None  # fraction where it is 0 (at once when <= fade_start)
 
 
 @dataclass
@@ -216,10 +215,9 @@ class ToolMotionTermConfig(RampedTermConfig):
     sigma_px: float = 8.0  # accumulated outline uncertainty (px) at which a target weighs 1/2
     mask_tolerance_px: int = 2  # a target within this of its instrument's mask at j is on it
     max_interval: int | None = None  # only pairs with |i - j| <= this (null: every pair)
-    # The term as an initialisation: its weight fades from value at fade_start to 0 at
-    # fade_end (fractions of train.steps; null: on to the end).
-    fade_start: float | None = None
-    fade_end: float | None = None
+    # The term as an initialisation (measured no better: docs/results.md).
+    fade_start: float | None = None  # fraction of train.steps where the weight starts to fade (null: never)
+    fade_end: float | None = None  # fraction of train.steps where it reaches 0 (set with fade_start)
     motion: ToolMotionConfig = field(default_factory=ToolMotionConfig)  # the estimate's options
 
     def ramp(self) -> Ramp | None:
