@@ -62,6 +62,20 @@ class ToolMotion:
         """bool [T]: frames where the instance is in view."""
         return np.isfinite(self.transforms[instance][:, 0, 0])
 
+    def present_at(self, instance: int, t: int, caller: str) -> np.ndarray:
+        """:meth:`present`, for carrying points queried on the instance at frame t.
+
+        Raises:
+            DataError: naming ``caller``, when the instance is not in view at t.
+        """
+        present = self.present(instance)
+        if not present[t]:
+            raise DataError(
+                f"{caller}: instance {instance} is not in view at frame {t}",
+                hint="pick the instance with ToolMotion.instance_at at the query frame",
+            )
+        return present
+
     def instance_at(self, t: np.ndarray, xy: np.ndarray, radius: int = 2) -> np.ndarray:
         """The instance under each point (within ``radius`` px), 0 for none.
 
@@ -97,12 +111,7 @@ class ToolMotion:
             bool [T], the frames where the instance is present.
         """
         transforms = self.transforms[instance]
-        present = self.present(instance)
-        if not present[t]:
-            raise DataError(
-                f"ToolMotion.carry: instance {instance} is not in view at frame {t}",
-                hint="pick the instance with ToolMotion.instance_at at the query frame",
-            )
+        present = self.present_at(instance, t, "ToolMotion.carry")
         to_first = np.linalg.inv(transforms[t])
         out = np.repeat(np.asarray(xy, np.float64)[:, None], len(transforms), axis=1)
         for frame in np.flatnonzero(present):

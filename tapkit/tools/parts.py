@@ -59,12 +59,7 @@ def carry_with_parts(
         the frames where the instance is present -- as :meth:`ToolMotion.carry`.
     """
     transforms = motion.transforms[instance]
-    present = motion.present(instance)
-    if not present[t]:
-        raise DataError(
-            f"carry_with_parts: instance {instance} is not in view at frame {t}",
-            hint="pick the instance with ToolMotion.instance_at at the query frame",
-        )
+    present = motion.present_at(instance, t, "carry_with_parts")
     if forward.shape[0] != len(transforms) - 1 or forward.shape != backward.shape:
         raise DataError(
             f"carry_with_parts: flows {forward.shape} / {backward.shape} do not fit a clip of "

@@ -87,8 +87,6 @@ def bilinear(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return top * (1 - wy) + bottom * wy
 
 
-_sample = bilinear
-
 
 def _inside(xy: np.ndarray, size: tuple[int, int], margin: float) -> np.ndarray:
     width, height = size
@@ -119,11 +117,11 @@ def chamfer_cost(
     mapped = apply(transform, points_a)
     keep = _inside(mapped, (width, height), border_px)
     if keep.any():
-        costs.append(_sample(field_b, mapped[keep]))
+        costs.append(bilinear(field_b, mapped[keep]))
     back = apply(np.linalg.inv(transform), points_b)
     keep = _inside(back, (width, height), border_px)
     if keep.any():
-        costs.append(_sample(field_a, back[keep]))
+        costs.append(bilinear(field_a, back[keep]))
     total = len(points_a) + len(points_b)
     if not costs or sum(len(c) for c in costs) < min_kept * total or not plausible(transform):
         # Most of the outline mapped off the frame: a transform that explains nothing
@@ -173,12 +171,12 @@ def refine_on_outline(
         if keep.sum() < 8:
             break
         q = q[keep]
-        r = _sample(field_b, q)
+        r = bilinear(field_b, q)
         inlier = r < truncate - 0.5
         if inlier.sum() < 8:
             break
         q, r = q[inlier], r[inlier]
-        g = _sample(grad_b, q)
+        g = bilinear(grad_b, q)
         c = q.mean(axis=0)
         d = q - c
         scale = max(float(np.sqrt((d**2).sum(axis=1).mean())), 1.0)
@@ -226,7 +224,7 @@ def _one_sided(transform, points_a, field_b, border_px, truncate) -> float:
     q = apply(transform, points_a)
     keep = _inside(q, (width, height), border_px)
     d = np.full(len(q), truncate)
-    d[keep] = _sample(field_b, q[keep])
+    d[keep] = bilinear(field_b, q[keep])
     return float(d.mean())
 
 
@@ -280,7 +278,7 @@ def fit_flow_similarity(
     src = np.stack([xs, ys], axis=1).astype(np.float32) * stride
     f = forward[src[:, 1].astype(np.int64), src[:, 0].astype(np.int64)]
     dst = src + f
-    b = _sample(backward, dst.astype(np.float64)).astype(np.float32)
+    b = bilinear(backward, dst.astype(np.float64)).astype(np.float32)
     consistent = np.linalg.norm(dst + b - src, axis=1) < max(1.0, 2 * ransac_px)
     if consistent.sum() < 10:
         return None, 0.0
