@@ -173,6 +173,8 @@ def estimate_tool_motion(
                 _realign_to_key(state, i, t + 1, config)
         for comp in new:
             state.start(t + 1, comp)
+    if config.claim_backwards:
+        _claim_backwards(state, masks, forward, backward, config)
     log.info(
         "tool motion: %d instance(s); steps from flow %d, from the outline %d",
         len(state.motion.masks),
@@ -262,6 +264,91 @@ def _step(
         if flow_cost <= costs[best] + config.flow_chamfer_slack:
             return flow_fit, flow_cost, FLOW
     return refined[best], costs[best], OUTLINE
+
+
+def _claim_backwards(
+    state: _State, masks: np.ndarray, forward: np.ndarray, backward: np.ndarray,
+    config: ToolMotionConfig,
+) -> None:
+    """Give each instance the mask pieces that become part of it, back to where it enters.
+
+    An instrument enters the view as slivers: a jaw tip at the border, a few dozen pixels,
+    too small to be an instance of its own (``min_area_fraction`` keeps mask noise out), and
+    the forward pass cannot know that the sliver joins an instance one frame later. A query
+    on it -- the first visible frame of a point on an entering instrument, exactly where
+    TAP-Vid queries it -- then had no instance and went to the tissue chain, and was lost.
+    Here, from the last frame back, every instance's mask at t+1 is moved back to t (by the
+    backward flow's similarity, and by the inverse of its step t -> t+1 or of its first step)
+    and takes the unowned mask components of frame t it covers; its step t -> t+1 is
+    re-estimated from the grown mask, and the transforms before t are re-based so that their
+    own steps are unchanged.
+    """
+    m = state.motion
+    num_frames = len(masks)
+    for t in range(num_frames - 2, -1, -1):
+        owned = np.zeros(masks.shape[1:], bool)
+        for i in m.masks:
+            owned |= m.masks[i][t]
+        orphans = components(masks[t] & ~owned, config.claim_min_area_px)
+        if not orphans:
+            continue
+        claims: dict[int, list[np.ndarray]] = {}
+        for comp in orphans:
+            best, best_share = 0, config.claim_overlap
+            for i in m.masks:
+                if not m.masks[i][t + 1].any():
+                    continue
+                share = float((_moved_back(m, i, t, backward, forward, config) & comp).sum())
+                share /= comp.sum()
+                if share >= best_share:
+                    best, best_share = i, share
+            if best:
+                claims.setdefault(best, []).append(comp)
+        for i, comps in claims.items():
+            _grow_back(m, i, t, np.any([m.masks[i][t], *comps], axis=0), forward, backward,
+                       config)
+
+
+def _moved_back(motion: ToolMotion, i: int, t: int, backward: np.ndarray,
+                forward: np.ndarray, config: ToolMotionConfig) -> np.ndarray:
+    """bool [H, W]: instance i's mask at t+1 moved back to frame t by every guess of the
+    motion t+1 -> t (its step inverted where it has one, else its first step inverted, and
+    the backward flow's similarity)."""
+    mask = motion.masks[i][t + 1]
+    transforms = motion.transforms[i]
+    guesses = []
+    if np.isfinite(transforms[t, 0, 0]):
+        guesses.append(transforms[t] @ np.linalg.inv(transforms[t + 1]))
+    elif t + 2 < len(transforms) and np.isfinite(transforms[t + 2, 0, 0]):
+        guesses.append(transforms[t + 1] @ np.linalg.inv(transforms[t + 2]))
+    back_fit, _ = sim.fit_flow_similarity(mask, backward[t], forward[t], config.erode_px,
+                                          config.flow_stride, config.ransac_px)
+    if back_fit is not None:
+        guesses.append(back_fit)
+    return np.any([mask] + [_warp(mask, g) for g in guesses], axis=0)
+
+
+def _grow_back(motion: ToolMotion, i: int, t: int, grown: np.ndarray, forward: np.ndarray,
+               backward: np.ndarray, config: ToolMotionConfig) -> None:
+    """Set instance i's mask at t to ``grown`` and re-estimate its step t -> t+1."""
+    transforms = motion.transforms[i]
+    was_present = bool(np.isfinite(transforms[t, 0, 0]))
+    nxt = t + 2 < len(transforms) and np.isfinite(transforms[t + 2, 0, 0])
+    velocity = transforms[t + 2] @ np.linalg.inv(transforms[t + 1]) if nxt else sim.IDENTITY
+    flow_fit, share = sim.fit_flow_similarity(grown, forward[t], backward[t], config.erode_px,
+                                              config.flow_stride, config.ransac_px)
+    step, cost, source = _step(grown, motion.masks[i][t + 1], flow_fit, share, velocity, config)
+    new_t = np.linalg.inv(step) @ transforms[t + 1]
+    if was_present:
+        # Right-multiplying keeps every earlier step (T[s+1] @ inv(T[s])) as it was.
+        rebase = np.linalg.inv(transforms[t]) @ new_t
+        earlier = np.flatnonzero(np.isfinite(transforms[:t, 0, 0]))
+        transforms[earlier] = transforms[earlier] @ rebase
+    else:
+        motion.uncertainty[i][t], motion.source[i][t] = 0.0, FIRST
+    transforms[t] = new_t
+    motion.masks[i][t] = grown
+    motion.uncertainty[i][t + 1], motion.source[i][t + 1] = cost, source
 
 
 def _realign_to_key(state: _State, i: int, t: int, config: ToolMotionConfig) -> None:

@@ -91,6 +91,29 @@ class TestToolMotion:
         error, present = carried_error(motion, poses, np.array([10.0, 0.0]), 4)
         assert present[first:].all() and error < 2.5, error
 
+    def test_an_instrument_entering_as_slivers_owns_them(self):
+        # Frame 0 shows only the tip, cut in two (two jaws): each piece is under the noise
+        # floor, so the instance starts at frame 1. A point queried on a sliver at frame 0 --
+        # its first visible frame, where a benchmark queries it -- must still be on the
+        # instrument and carried with it, not left to the tissue chain.
+        poses = [pose(0.0, -6.0 + 7.0 * t, 50.0) for t in range(T)]
+        masks, forward, backward, _ = scene([poses], textured_flow=False)
+        masks[0, 49:51] = False
+        local = np.array([12.0, -4.0])  # on the upper jaw, 3 px inside the frame at frame 0
+        xy = apply(poses[0], local[None])
+        assert masks[0, int(round(xy[0, 1])), int(round(xy[0, 0]))]
+        config = ToolMotionConfig(min_area_fraction=0.005)  # 61 px: both slivers are below
+        without = estimate_tool_motion(masks, forward, backward,
+                                       ToolMotionConfig(min_area_fraction=0.005,
+                                                        claim_backwards=False))
+        assert without.instance_at(np.array([0]), xy)[0] == 0, "the scene must need the claim"
+        motion = estimate_tool_motion(masks, forward, backward, config)
+        (instance,) = motion.masks
+        assert motion.present(instance).all()
+        assert motion.masks[instance][0].sum() == masks[0].sum()  # both slivers
+        error, present = carried_error(motion, poses, local, 0)
+        assert present.all() and error < 2.5, error
+
     def test_crossing_tools_keep_their_identities(self):
         motion, front, back = self._crossing()
         assert len(motion.masks) == 2
