@@ -91,6 +91,9 @@ class ToolChainConfig(ComponentConfig):
     relative_threshold: float = 0.05  # as flow_chain.relative_threshold
     reacquire: bool = True  # as flow_chain.reacquire
     batch_pairs: int = 8  # frame pairs per flow-supervisor call
+    tissue: str = "flow_chain"  # tissue queries: flow_chain (adjacent flows; the four options
+    #   above) or mft (MFT over log-spaced flows, options in mft below; O(T x deltas) flows)
+    mft: MFTConfig = field(default_factory=MFTConfig)  # MFT's options, used with tissue=mft
 
     def flow_chain_config(self) -> FlowChainConfig:
         """The flow-chain options the tissue queries run with."""

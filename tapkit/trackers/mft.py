@@ -347,6 +347,15 @@ class MFTTracker(Tracker):
         return dataclasses.asdict(self.config)
 
     def track(self, inputs: TrackInputs, queries: Queries) -> Tracks:
+        frames = np.asarray(inputs.clip.frames)
+        num_frames, height, width = frames.shape[:3]
+        pair_flow = self.flow_lookup(inputs, queries)
+        return self.track_with_flows(queries, pair_flow, num_frames, (width, height), frames)
+
+    def flow_lookup(self, inputs: TrackInputs, queries: Queries) -> PairFlow:
+        """The flows :func:`needed_pairs` names for these queries, computed (or read) through
+        the preprocessing cache, as a ``pair_flow(i, j)`` lookup (also used by ``tool_chain``
+        for its tissue queries)."""
         from tapkit.preprocess import PreprocessConfig, preprocess
         from tapkit.preprocess.cache import FlowCache
         from tapkit.preprocess.stage import direct_flows
@@ -385,7 +394,7 @@ class MFTTracker(Tracker):
             with np.load(store.direct_path(i, j)) as data:
                 return np.asarray(data["flow"])
 
-        return self.track_with_flows(queries, pair_flow, num_frames, (width, height), frames)
+        return pair_flow
 
     def track_with_flows(
         self,

@@ -9,10 +9,12 @@ leaves the frame, or where it falls off its instrument's mask (hidden by another
 ``motion.parts`` on, a point on the mask also follows its part's residual flow where that is
 reliable (:mod:`tapkit.tools.parts`), so a jaw or wrist point keeps up with the articulation.
 
-A query on tissue is carried by the flow chain (:mod:`tapkit.trackers.flow_chain`), with the
-flow under the instruments replaced by the tissue flow around them: under a tool, the flow is
-the tool's, and a tissue point carried by it would leave with the tool. Instruments are in
-front of the tissue, so a tissue point on a tool mask is occluded.
+A query on tissue is carried by the flow chain (:mod:`tapkit.trackers.flow_chain`), or with
+``tissue=mft`` by MFT (:mod:`tapkit.trackers.mft`: the best of several flow chains, from
+reference frames 1, 2, 4, ... back), with the flow under the instruments replaced by the
+tissue flow around them: under a tool, the flow is the tool's, and a tissue point carried by
+it would leave with the tool. Instruments are in front of the tissue, so a tissue point on a
+tool mask is occluded.
 """
 
 from __future__ import annotations
@@ -28,9 +30,13 @@ from tapkit.tools.motion import ToolMotion, estimate_tool_motion
 from tapkit.tools.parts import carry_with_parts
 from tapkit.trackers.config import ToolChainConfig
 from tapkit.trackers.flow_chain import FlowChainTracker, adjacent_flows
+from tapkit.trackers.mft import MFTTracker, PairFlow
 from tapkit.types import Queries, Tracks
 
 log = logging.getLogger(__name__)
+
+#: What ``tracker.tissue`` may name: the tracker of the queries on no instrument.
+TISSUE_TRACKERS = ("flow_chain", "mft")
 
 
 def tissue_flow(flow: np.ndarray, tool: np.ndarray, dilate_px: int, sigma: float) -> np.ndarray:
@@ -70,6 +76,16 @@ class ToolChainTracker(Tracker):
     uses = ("mask", "flow")
     config: ToolChainConfig
 
+    def __init__(self, config: ToolChainConfig) -> None:
+        super().__init__(config)
+        if config.tissue not in TISSUE_TRACKERS:
+            raise ConfigError(
+                f"tracker.tissue={config.tissue!r}: unknown tissue tracker",
+                hint=f"use one of {', '.join(TISSUE_TRACKERS)}",
+            )
+        if config.tissue == "mft":
+            MFTTracker(config.mft)  # its options checked now, before any flow is computed
+
     def track(self, inputs: TrackInputs, queries: Queries) -> Tracks:
         clip = inputs.clip
         mask_provider = inputs.components["mask"]
@@ -81,11 +97,22 @@ class ToolChainTracker(Tracker):
         flow = inputs.components["flow"]
         with inputs.stage("masks"):
             masks = np.asarray(mask_provider(clip), bool)
-        with inputs.stage("flow"):
-            forward, backward = adjacent_flows(flow, clip.frames, self.config.batch_pairs)
+        pair_flow = None
+        if self.config.tissue == "mft":
+            # MFT's flows (the preprocessing cache's, with the adjacent pairs among them) serve
+            # the tool motion too: one set of flows, computed once per clip and flow component.
+            pair_flow = MFTTracker(self.config.mft).flow_lookup(inputs, queries)
+            with inputs.stage("flow"):
+                steps = range(len(clip.frames) - 1)
+                forward = np.stack([pair_flow(t, t + 1) for t in steps])
+                backward = np.stack([pair_flow(t + 1, t) for t in steps])
+        else:
+            with inputs.stage("flow"):
+                forward, backward = adjacent_flows(flow, clip.frames, self.config.batch_pairs)
         with inputs.stage("tool_motion"):
             motion = estimate_tool_motion(masks, forward, backward, self.config.motion)
-        return self.track_with(queries, masks, forward, backward, motion)
+        return self.track_with(queries, masks, forward, backward, motion, pair_flow,
+                               np.asarray(clip.frames))
 
     def track_with(
         self,
@@ -94,9 +121,13 @@ class ToolChainTracker(Tracker):
         forward: np.ndarray,
         backward: np.ndarray,
         motion: ToolMotion,
+        pair_flow: PairFlow | None = None,
+        frames: np.ndarray | None = None,
     ) -> Tracks:
         """Track from precomputed masks bool [T, H, W], adjacent flows [T-1, H, W, 2] each
-        direction and the tool-motion estimate."""
+        direction and the tool-motion estimate; with ``tissue=mft`` also ``pair_flow(i, j)``,
+        the flows of :func:`tapkit.trackers.mft.needed_pairs`, and the uint8 [T, H, W, 3]
+        frames for MFT's appearance check (None: no check)."""
         num_frames, height, width = masks.shape
         instance = motion.instance_at(queries.t, queries.xy, self.config.query_radius_px)
         xy = np.zeros((len(queries), num_frames, 2), np.float32)
@@ -104,18 +135,8 @@ class ToolChainTracker(Tracker):
 
         tissue = np.flatnonzero(instance == 0)
         if len(tissue):
-            fwd = np.stack([
-                tissue_flow(forward[t], masks[t], self.config.fill_dilate_px,
-                            self.config.fill_sigma_px)
-                for t in range(num_frames - 1)
-            ])
-            bwd = np.stack([
-                tissue_flow(backward[t], masks[t + 1], self.config.fill_dilate_px,
-                            self.config.fill_sigma_px)
-                for t in range(num_frames - 1)
-            ])
-            chain = FlowChainTracker(self.config.flow_chain_config())
-            tracks = chain.track_with_flows(queries.subset(tissue), fwd, bwd, (width, height))
+            tracks = self._track_tissue(queries.subset(tissue), masks, forward, backward,
+                                        pair_flow, frames)
             xy[tissue], score[tissue] = tracks.xy, tracks.occlusion_score
             under = self._on_mask(masks, tracks.xy, -self.config.tissue_occlusion_px)
             score[tissue] = np.where(under, np.maximum(score[tissue], 2.0), score[tissue])
@@ -140,6 +161,37 @@ class ToolChainTracker(Tracker):
                 hidden[:, t] = False
                 score[sub] = np.where(hidden, 2.0, 0.0)
         return Tracks(xy=xy, occluded=score > 1.0, occlusion_score=score)
+
+    def _track_tissue(
+        self,
+        queries: Queries,
+        masks: np.ndarray,
+        forward: np.ndarray,
+        backward: np.ndarray,
+        pair_flow: PairFlow | None,
+        frames: np.ndarray | None,
+    ) -> Tracks:
+        """The tissue queries, by the flow chain or MFT on tissue flow (the flow of each pair's
+        source frame filled under its tools)."""
+        num_frames, height, width = masks.shape
+
+        def fill(flow: np.ndarray, source: int) -> np.ndarray:
+            return tissue_flow(flow, masks[source], self.config.fill_dilate_px,
+                               self.config.fill_sigma_px)
+
+        if self.config.tissue == "mft":
+            if pair_flow is None:
+                raise ConfigError(
+                    "tool_chain with tracker.tissue=mft needs MFT's flows (pair_flow)",
+                    hint="call track(), or pass pair_flow to track_with()",
+                )
+            mft = MFTTracker(self.config.mft)
+            return mft.track_with_flows(queries, lambda i, j: fill(pair_flow(i, j), i),
+                                        num_frames, (width, height), frames)
+        fwd = np.stack([fill(forward[t], t) for t in range(num_frames - 1)])
+        bwd = np.stack([fill(backward[t], t + 1) for t in range(num_frames - 1)])
+        chain = FlowChainTracker(self.config.flow_chain_config())
+        return chain.track_with_flows(queries, fwd, bwd, (width, height))
 
     @staticmethod
     def _outside(xy: np.ndarray, width: int, height: int) -> np.ndarray:

@@ -9,7 +9,7 @@ from tools.scenes import H, W, apply, pose, scene
 from tapkit.errors import ConfigError
 from tapkit.testing import TrackerContract
 from tapkit.tools.motion import estimate_tool_motion
-from tapkit.trackers.config import ToolChainConfig
+from tapkit.trackers.config import MFTConfig, ToolChainConfig
 from tapkit.trackers.tool_chain import ToolChainTracker, tissue_flow
 from tapkit.types import Clip, Queries
 
@@ -64,6 +64,64 @@ def test_jaw_point_is_carried_by_its_part_with_motion_parts_on():
     assert errors[True] < 2.0 and errors[False] > 5.0, errors
 
 
+def sweeping_scene():
+    """A tool sweeping down across tissue that drifts right by 1 px a frame; flows between any
+    two frames are exact (the tool's motion on its pixels, the tissue's elsewhere)."""
+    poses = [pose(0.0, 75.0, 10.0 + 9.0 * t) for t in range(T)]
+    masks, _, _, _ = scene([poses], textured_flow=True)
+    ys, xs = np.mgrid[0:H, 0:W]
+    grid = np.stack([xs, ys], -1).reshape(-1, 2).astype(float)
+
+    def pair_flow(i: int, j: int) -> np.ndarray:
+        flow = np.zeros((H, W, 2), np.float32)
+        flow[..., 0] = j - i
+        step = poses[j] @ np.linalg.inv(poses[i])
+        flow[masks[i]] = (apply(step, grid) - grid).reshape(H, W, 2)[masks[i]]
+        return flow
+
+    forward = np.stack([pair_flow(t, t + 1) for t in range(T - 1)])
+    backward = np.stack([pair_flow(t + 1, t) for t in range(T - 1)])
+    return poses, masks, forward, backward, pair_flow
+
+
+@pytest.mark.parametrize("tissue", ["flow_chain", "mft"])
+def test_tissue_under_a_passing_tool_stays_with_the_tissue(tissue):
+    # The tool covers the tissue point at frame 3 only; its flow there points down with the
+    # tool. Either tissue tracker, on tissue flow, keeps the point drifting right with the
+    # tissue, hidden while covered, and the tool point goes with the tool.
+    poses, masks, forward, backward, pair_flow = sweeping_scene()
+    tissue_xy = np.array([[40.0, 35.0]])
+    covered = np.array([masks[t, 35, 40 + t] for t in range(T)])
+    assert covered[3] and covered.sum() == 1, "the scene must cover the point once"
+    local = np.array([[-20.0, 1.0]])
+    queries = Queries(t=[0, 0], xy=np.concatenate([tissue_xy, apply(poses[0], local)]))
+    config = ToolChainConfig(tissue=tissue)
+    motion = estimate_tool_motion(masks, forward, backward, config.motion)
+    tracks = ToolChainTracker(config).track_with(queries, masks, forward, backward, motion,
+                                                 pair_flow if tissue == "mft" else None)
+    truth = tissue_xy + np.stack([np.arange(T), np.zeros(T)], axis=1)
+    assert np.abs(tracks.xy[0, ~covered] - truth[~covered]).max() < 0.5
+    assert tracks.occluded[0, covered].all() and not tracks.occluded[0, ~covered].any()
+    tool_truth = np.stack([apply(p, local)[0] for p in poses])
+    assert np.abs(tracks.xy[1] - tool_truth).max() < 2.0
+
+
+def test_tissue_mft_without_its_flows_is_a_clear_error():
+    poses, masks, forward, backward, _ = sweeping_scene()
+    config = ToolChainConfig(tissue="mft")
+    motion = estimate_tool_motion(masks, forward, backward, config.motion)
+    with pytest.raises(ConfigError, match="pair_flow"):
+        ToolChainTracker(config).track_with(Queries(t=[0], xy=[[40.0, 35.0]]), masks,
+                                            forward, backward, motion)
+
+
+def test_an_unknown_tissue_tracker_is_a_clear_error():
+    with pytest.raises(ConfigError, match="tracker.tissue='raft'"):
+        ToolChainTracker(ToolChainConfig(tissue="raft"))
+    with pytest.raises(ConfigError, match="deltas"):  # MFT's options checked up front
+        ToolChainTracker(ToolChainConfig(tissue="mft", mft=MFTConfig(deltas=[2, 4])))
+
+
 def test_tissue_flow_replaces_the_flow_on_tools_by_the_tissue_around_them():
     flow = np.zeros((H, W, 2), np.float32)
     flow[..., 0] = 1.5  # tissue moves right
@@ -91,6 +149,11 @@ class TestToolChainContract(TrackerContract):
 
     def make_component(self):
         return ToolChainTracker(ToolChainConfig())
+
+
+class TestToolChainMFTContract(TestToolChainContract):
+    def make_component(self):
+        return ToolChainTracker(ToolChainConfig(tissue="mft"))
 
 
 def test_no_masks_is_a_clear_error():
