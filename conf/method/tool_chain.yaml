@@ -3,8 +3,9 @@
 # motion, estimated from the tool masks (outline alignment) and the flow inside them (RANSAC),
 # plus, on articulating parts (jaws, wrist), the part's own residual flow where it is reliable
 # (tracker.motion.parts, on by default; false: one similarity per instrument);
-# tissue points by chained flow with the flow under the tools filled from the tissue around
-# them; occlusion from the masks (tools in front of tissue). Training-free, weight-free.
+# tissue points by MFT (tracker.tissue=mft, the default; flow_chain: chained adjacent flow) on
+# flow whose values under the tools are filled from the tissue around them; occlusion from the
+# masks (tools in front of tissue). Training-free, weight-free.
 #   python -m tapkit +method=tool_chain                      (the demo, with its masks)
 #   python -m tapkit +method=tool_chain data=video data.path=clip.mp4 mask=color
 defaults:

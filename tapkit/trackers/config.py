@@ -91,8 +91,10 @@ class ToolChainConfig(ComponentConfig):
     relative_threshold: float = 0.05  # as flow_chain.relative_threshold
     reacquire: bool = True  # as flow_chain.reacquire
     batch_pairs: int = 8  # frame pairs per flow-supervisor call
-    tissue: str = "flow_chain"  # tissue queries: flow_chain (adjacent flows; the four options
-    #   above) or mft (MFT over log-spaced flows, options in mft below; O(T x deltas) flows)
+    # Tissue queries: mft (MFT over log-spaced flows, options in mft below; O(T x deltas) flows)
+    # or flow_chain (adjacent flows; the four options above). mft: tissue AJ 80.8 -> 93.0 on
+    # seeds 0-4, 77.7 -> 95.5 on fresh seeds 5-9, medium + hard (docs/results.md).
+    tissue: str = "mft"  # the tissue tracker: mft or flow_chain
     mft: MFTConfig = field(default_factory=MFTConfig)  # MFT's options, used with tissue=mft
 
     def flow_chain_config(self) -> FlowChainConfig:

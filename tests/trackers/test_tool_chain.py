@@ -23,15 +23,21 @@ def entering_scene():
     return poses, masks, forward, backward
 
 
-def test_tool_point_entering_is_carried_and_hidden_before_it_enters():
+@pytest.mark.parametrize("tissue", ["mft", "flow_chain"])
+def test_tool_point_entering_is_carried_and_hidden_before_it_enters(tissue):
     poses, masks, forward, backward = entering_scene()
-    config = ToolChainConfig()
+    config = ToolChainConfig(tissue=tissue)
+
+    def still(i: int, j: int) -> np.ndarray:  # every pair's flow: the scene's zero flow
+        return np.zeros((H, W, 2), np.float32)
+
     motion = estimate_tool_motion(masks, forward, backward, config.motion)
     local = np.array([[-30.0, 2.0]])  # on the shaft, in view from frame 4 on
     first = next(t for t in range(T) if apply(poses[t], local)[0, 0] >= 0.5)
     tissue_xy = np.array([[60.0, 50.0]])  # under the tool from frame ~5 on
     queries = Queries(t=[first, 0], xy=np.concatenate([apply(poses[first], local), tissue_xy]))
-    tracks = ToolChainTracker(config).track_with(queries, masks, forward, backward, motion)
+    tracks = ToolChainTracker(config).track_with(queries, masks, forward, backward, motion,
+                                                 still)
     truth = np.stack([apply(p, local)[0] for p in poses])
     visible = truth[:, 0] >= 0.5
     assert np.abs(tracks.xy[0, visible] - truth[visible]).max() < 2.5
