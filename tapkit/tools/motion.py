@@ -292,14 +292,15 @@ def _claim_backwards(
         orphans = components(masks[t] & ~owned, config.claim_min_area_px)
         if not orphans:
             continue
+        moved = {
+            i: _moved_back(m, i, t, backward, forward, config)
+            for i in m.masks if m.masks[i][t + 1].any()
+        }
         claims: dict[int, list[np.ndarray]] = {}
         for comp in orphans:
             best, best_share = 0, config.claim_overlap
-            for i in m.masks:
-                if not m.masks[i][t + 1].any():
-                    continue
-                share = float((_moved_back(m, i, t, backward, forward, config) & comp).sum())
-                share /= comp.sum()
+            for i, back in moved.items():
+                share = float((back & comp).sum()) / comp.sum()
                 if share >= best_share:
                     best, best_share = i, share
             if best:
