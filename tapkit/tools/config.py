@@ -27,6 +27,7 @@ class ToolMotionConfig:
     keyframe_every: int = 0  # re-align directly against the key frame every this many frames (0: off)
     match_overlap: float = 0.2  # share of an instance's predicted mask a component must cover
     max_jump_fraction: float = 0.35  # farthest centroid jump (share of max(W, H)) for an identity
+    resplit_shared: bool = True  # a component instruments share is split again by each one's own step
     claim_backwards: bool = True  # an instance takes the smaller mask pieces it grows from (entering slivers)
     claim_min_area_px: int = 10  # ... of at least this many pixels
     claim_overlap: float = 0.3  # ... whose share covered by the instance's mask moved back is at least this

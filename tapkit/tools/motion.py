@@ -31,7 +31,7 @@ import numpy as np
 from tapkit.errors import DataError
 from tapkit.tools import similarity as sim
 from tapkit.tools.config import ToolMotionConfig
-from tapkit.tools.instances import components, match_instances
+from tapkit.tools.instances import components, match_instances, split_component
 
 log = logging.getLogger(__name__)
 
@@ -158,16 +158,19 @@ def estimate_tool_motion(
             guesses[i] = (flow_fit, share)
             moved = [state.velocity[i]] + ([flow_fit] if flow_fit is not None else [])
             predicted[i] = np.any([_warp(mask, s) for s in moved], axis=0)
-        assigned, new = match_instances(
-            predicted, components(masks[t + 1], min_area), config.match_overlap, max_jump
-        )
+        comps = components(masks[t + 1], min_area)
+        assigned, new = match_instances(predicted, comps, config.match_overlap, max_jump)
+        steps = {}
         for i in list(state.alive):
             if i not in assigned:
                 state.alive.remove(i)  # left the view, or hidden: a later return is a new id
                 continue
             flow_fit, share = guesses[i]
-            step, cost, source = _step(state.motion.masks[i][t], assigned[i], flow_fit, share,
-                                       state.velocity[i], config)
+            steps[i] = _step(state.motion.masks[i][t], assigned[i], flow_fit, share,
+                             state.velocity[i], config)
+        if config.resplit_shared:
+            _resplit_shared(state, t, comps, assigned, steps, guesses, config)
+        for i, (step, cost, source) in steps.items():
             state.advance(i, t + 1, assigned[i], step, cost, source)
             if config.keyframe_every and t + 1 - state.key[i] >= config.keyframe_every:
                 _realign_to_key(state, i, t + 1, config)
@@ -264,6 +267,32 @@ def _step(
         if flow_cost <= costs[best] + config.flow_chamfer_slack:
             return flow_fit, flow_cost, FLOW
     return refined[best], costs[best], OUTLINE
+
+
+def _resplit_shared(state: _State, t: int, comps: list[np.ndarray],
+                    assigned: dict[int, np.ndarray], steps: dict, guesses: dict,
+                    config: ToolMotionConfig) -> None:
+    """Instruments that share a component (crossing, overlapping): split it again by each
+    one's mask moved by its own estimated step, and re-estimate the steps from those parts.
+
+    The first split is by the predictions (velocity and flow fit together), which are loose:
+    their union covers more than one instrument, and the shared pixels go to both, so one
+    instance can take the whole union and then follow it. One more round with each
+    instance's own step keeps each part the size of its instrument.
+    """
+    for comp in comps:
+        group = [i for i in steps if (assigned[i] & comp).any()]
+        if len(group) < 2:
+            continue
+        moved = {i: _warp(state.motion.masks[i][t], steps[i][0]) for i in group}
+        parts = split_component(comp, moved)
+        for i in group:
+            if parts[i].sum() < 10:
+                continue
+            flow_fit, share = guesses[i]
+            assigned[i] = parts[i]
+            steps[i] = _step(state.motion.masks[i][t], parts[i], flow_fit, share,
+                             state.velocity[i], config)
 
 
 def _claim_backwards(

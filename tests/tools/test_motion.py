@@ -136,6 +136,30 @@ class TestToolMotion:
         assert any(_touch(visible[:, t]) for t in range(T)), "the scene must make the tools touch"
         return estimate_tool_motion(masks, forward, backward, ToolMotionConfig()), front, back
 
+    def test_a_blurred_fast_crossing_is_split_by_each_tools_own_step(self):
+        # Textureless tools (zero flow) and a fast front tool (12 px a frame) sweeping over
+        # the still back one: the first split, by loose predictions (the velocity and the
+        # zero-flow fit together), hands the front instance pixels of the back tool, more
+        # with every frame of the crossing; split again by each tool's own step, the front
+        # instance keeps exactly its own pixels. (In this clean scene the position stays
+        # exact either way; on the synthetic suite the swollen mask is what drags an
+        # instance along with the other tool: docs/results.md.)
+        num = 8  # the front tool leaves the view after frame 7
+        front = [pose(0.0, 75.0 + 1.0 * t, 5.0 + 12.0 * t) for t in range(num)]
+        back = [pose(-np.pi / 2, 95.0, 55.0) for _ in range(num)]
+        masks, forward, backward, visible = scene([front, back], textured_flow=False)
+        local = np.array([10.0, 0.0])
+        taken = {}
+        for resplit in (False, True):
+            config = ToolMotionConfig(resplit_shared=resplit)
+            motion = estimate_tool_motion(masks, forward, backward, config)
+            xy = apply(front[0], local[None])
+            k = int(motion.instance_at(np.array([0]), xy)[0])
+            taken[resplit] = int((motion.masks[k] & ~visible[0]).sum())  # not the front's
+            error, present = carried_error(motion, front, local, 0)
+            assert present.all() and error < 1.0, error
+        assert taken[True] == 0 and taken[False] > 400, taken
+
     def test_carry_refuses_a_frame_without_the_instance(self):
         poses = [pose(0.0, -6.0 + 7.0 * t, 50.0) for t in range(T)]
         masks, forward, backward, _ = scene([poses], textured_flow=False)
