@@ -87,7 +87,6 @@ def bilinear(field: np.ndarray, xy: np.ndarray) -> np.ndarray:
     return top * (1 - wy) + bottom * wy
 
 
-
 def _inside(xy: np.ndarray, size: tuple[int, int], margin: float) -> np.ndarray:
     width, height = size
     return (

@@ -9,11 +9,11 @@ leaves the frame, or where it falls off its instrument's mask (hidden by another
 ``motion.parts`` on, a point on the mask also follows its part's residual flow where that is
 reliable (:mod:`tapkit.tools.parts`), so a jaw or wrist point keeps up with the articulation.
 
-A query on tissue is carried by the flow chain (:mod:`tapkit.trackers.flow_chain`), or with
-``tissue=mft`` by MFT (:mod:`tapkit.trackers.mft`: the best of several flow chains, from
-reference frames 1, 2, 4, ... back), with the flow under the instruments replaced by the
-tissue flow around them: under a tool, the flow is the tool's, and a tissue point carried by
-it would leave with the tool. Instruments are in front of the tissue, so a tissue point on a
+A query on tissue is carried by MFT (``tissue=mft``, the default; :mod:`tapkit.trackers.mft`:
+the best of several flow chains, from reference frames 1, 2, 4, ... back) or by the flow chain
+(``tissue=flow_chain``, :mod:`tapkit.trackers.flow_chain`), with the flow under the instruments
+replaced by the tissue flow around them: under a tool, the flow is the tool's, and a tissue
+point carried by it would leave with the tool. Instruments are in front of the tissue, so a tissue point on a
 tool mask is occluded.
 """
 
