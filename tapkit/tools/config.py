@@ -25,6 +25,18 @@ class ToolMotionConfig:
     border_px: int = 3  # outline within this of the frame border is the frame's, not the tool's
     refine_iterations: int = 15  # Gauss-Newton iterations of the silhouette alignment
     keyframe_every: int = 0  # re-align directly against the key frame every this many frames (0: off)
+    # Drift correction by the instrument's own texture (tapkit.tools.appearance; needs frames).
+    photometric: bool = True  # refine each frame's chained transform against a key frame's texture
+    photo_texture_min: float = 1e-3  # template pixels: structure-tensor min eigenvalue at least this
+    photo_points: int = 1500  # at most this many template pixels, spread evenly
+    photo_accept: float = 0.85  # a refinement is kept when the aligned texture correlates this well
+    photo_rekey: float = 0.92  # the key frame moves to a frame that correlates less than this
+    photo_max_px: float = 24.0  # nor when it moves the template points by more than this on average
+    photo_search_px: float = 18.0  # alignments start from shifts along the shaft up to this ...
+    photo_search_step: float = 6.0  # ... this far apart (one alignment reaches a few px)
+    photo_shift_margin: float = 0.02  # a shifted start must correlate this much better to win
+    photo_min_points: int = 100  # a key frame needs this many textured pixels (not a sliver)
+    photo_iterations: int = 10  # Gauss-Newton iterations per level
     match_overlap: float = 0.2  # share of an instance's predicted mask a component must cover
     max_jump_fraction: float = 0.35  # farthest centroid jump (share of max(W, H)) for an identity
     resplit_shared: bool = True  # a component instruments share is split again by each one's own step

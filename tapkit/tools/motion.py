@@ -16,6 +16,12 @@ the instance's first frame to every frame, and every ``keyframe_every`` frames t
 re-aligned directly against the last key frame's mask (off by default: measured worse on the
 synthetic suite, where the silhouette changes between key frames; docs/methods.md).
 
+Given the frames, every frame's chained transform is also refined against a key frame's
+*texture* (``photometric``, on; :mod:`tapkit.tools.appearance`): the chain drifts along the
+shaft, where neither the outline nor a plain shaft's flow sees the slide, and the rings,
+wrist and jaws do. The correction is kept only where the texture correlates well and the
+outline agrees; the key frame moves only from a well-aligned, sharp frame.
+
 The estimate is one motion per instance; :func:`tapkit.tools.parts.carry_with_parts` carries
 points on articulating parts (jaws, wrist) by it plus their part's own residual flow.
 """
@@ -29,6 +35,7 @@ import cv2
 import numpy as np
 
 from tapkit.errors import DataError
+from tapkit.tools import appearance
 from tapkit.tools import similarity as sim
 from tapkit.tools.config import ToolMotionConfig
 from tapkit.tools.instances import components, match_instances, split_component
@@ -51,12 +58,16 @@ class ToolMotion:
         uncertainty: id -> float32 [T], px: the outline distance left by the step into frame t
             (0 at the first frame, inf where absent).
         source: id -> int8 [T], :data:`FIRST`, :data:`FLOW` or :data:`OUTLINE` (-1 absent).
+        steps: id -> float64 [T, 3, 3], the step estimated from frame t-1 into t from the flow
+            or the outline, before the texture's drift correction moved ``transforms[t]``
+            (NaN where there is none): what the flow said, for the parts' residual flow.
     """
 
     masks: dict[int, np.ndarray] = field(default_factory=dict)
     transforms: dict[int, np.ndarray] = field(default_factory=dict)
     uncertainty: dict[int, np.ndarray] = field(default_factory=dict)
     source: dict[int, np.ndarray] = field(default_factory=dict)
+    steps: dict[int, np.ndarray] = field(default_factory=dict)
 
     def present(self, instance: int) -> np.ndarray:
         """bool [T]: frames where the instance is in view."""
@@ -120,7 +131,11 @@ class ToolMotion:
 
 
 def estimate_tool_motion(
-    masks: np.ndarray, forward: np.ndarray, backward: np.ndarray, config: ToolMotionConfig
+    masks: np.ndarray,
+    forward: np.ndarray,
+    backward: np.ndarray,
+    config: ToolMotionConfig,
+    frames: np.ndarray | None = None,
 ) -> ToolMotion:
     """Estimate every instrument instance's motion through a clip.
 
@@ -129,6 +144,8 @@ def estimate_tool_motion(
         forward: float32 [T-1, H, W, 2], flow t -> t+1; backward: float32 [T-1, H, W, 2],
             t+1 -> t (:func:`tapkit.trackers.flow_chain.adjacent_flows`).
         config: the estimate's options.
+        frames: uint8 [T, H, W, 3] RGB at the masks' resolution, for the drift correction by
+            the instruments' texture (``config.photometric``; None: no correction).
 
     Returns:
         The :class:`ToolMotion`.
@@ -144,17 +161,20 @@ def estimate_tool_motion(
     min_area = max(int(config.min_area_fraction * height * width), 10)
     max_jump = config.max_jump_fraction * max(width, height)
     state = _State(num_frames, (height, width))
+    photometric = config.photometric and frames is not None
+    if photometric:
+        frames = _checked_frames(frames, masks.shape)
+        current = appearance.prepare(frames[0])
     for comp in components(masks[0], min_area):
         state.start(0, comp)
+        if photometric:
+            _realign_photometric(state, state.alive[-1], 0, current, config)
     for t in range(num_frames - 1):
         guesses = {}
         predicted = {}
         for i in state.alive:
             mask = state.motion.masks[i][t]
-            flow_fit, share = sim.fit_flow_similarity(
-                mask, forward[t], backward[t], config.erode_px, config.flow_stride,
-                config.ransac_px,
-            )
+            flow_fit, share = _flow_fit(mask, forward[t], backward[t], config)
             guesses[i] = (flow_fit, share)
             moved = [state.velocity[i]] + ([flow_fit] if flow_fit is not None else [])
             predicted[i] = np.any([_warp(mask, s) for s in moved], axis=0)
@@ -170,12 +190,18 @@ def estimate_tool_motion(
                              state.velocity[i], config)
         if config.resplit_shared:
             _resplit_shared(state, t, comps, assigned, steps, guesses, config)
+        if photometric:
+            current = appearance.prepare(frames[t + 1])
         for i, (step, cost, source) in steps.items():
             state.advance(i, t + 1, assigned[i], step, cost, source)
             if config.keyframe_every and t + 1 - state.key[i] >= config.keyframe_every:
                 _realign_to_key(state, i, t + 1, config)
+            if photometric:
+                _realign_photometric(state, i, t + 1, current, config)
         for comp in new:
             state.start(t + 1, comp)
+            if photometric:
+                _realign_photometric(state, state.alive[-1], t + 1, current, config)
     if config.claim_backwards:
         _claim_backwards(state, masks, forward, backward, config)
     log.info(
@@ -196,6 +222,7 @@ class _State:
         self.alive: list[int] = []
         self.velocity: dict[int, np.ndarray] = {}
         self.key: dict[int, int] = {}
+        self.templates: dict[int, appearance.Template] = {}
 
     def start(self, t: int, mask: np.ndarray) -> None:
         i = len(self.motion.masks) + 1
@@ -204,6 +231,7 @@ class _State:
         m.transforms[i] = np.full((self.num_frames, 3, 3), np.nan)
         m.uncertainty[i] = np.full(self.num_frames, np.inf, np.float32)
         m.source[i] = np.full(self.num_frames, -1, np.int8)
+        m.steps[i] = np.full((self.num_frames, 3, 3), np.nan)
         m.masks[i][t], m.transforms[i][t] = mask, np.eye(3)
         m.uncertainty[i][t], m.source[i][t] = 0.0, FIRST
         self.alive.append(i)
@@ -214,8 +242,94 @@ class _State:
         m = self.motion
         m.masks[i][t] = mask
         m.transforms[i][t] = step @ m.transforms[i][t - 1]
+        m.steps[i][t] = step
         m.uncertainty[i][t], m.source[i][t] = cost, source
         self.velocity[i] = step
+
+
+def _checked_frames(frames: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
+    frames = np.asarray(frames)
+    if frames.shape[:3] != tuple(shape) or frames.ndim != 4 or frames.dtype != np.uint8:
+        raise DataError(
+            f"tool motion: frames {frames.shape} {frames.dtype} do not match the masks "
+            f"[T, H, W] = {tuple(shape)}",
+            hint="give uint8 [T, H, W, 3] RGB frames at the masks' (the flow's) resolution",
+        )
+    return frames
+
+
+def _realign_photometric(state: _State, i: int, t: int, frame: appearance.Frame,
+                         config: ToolMotionConfig) -> None:
+    """Refine instance i's transform at t against its key frame's texture
+    (:mod:`tapkit.tools.appearance`), and move the key frame where that no longer fits."""
+    m = state.motion
+    mask = m.masks[i][t]
+
+    def new_template() -> appearance.Template | None:
+        return appearance.template(frame, t, mask, config.erode_px, config.photo_texture_min,
+                                   config.photo_points, config.photo_min_points)
+
+    tpl = state.templates.get(i)
+    if tpl is None:
+        fresh = new_template()
+        if fresh is not None:
+            state.templates[i] = fresh
+        return
+    transforms = m.transforms[i]
+    chained = transforms[t] @ np.linalg.inv(transforms[tpl.frame])
+    # The chain drifts along the shaft (the outline cannot see that slide, blurred steps
+    # underestimate it), further than one alignment's reach: start from shifts along the axis.
+    axis = _principal_axis(mask)
+    shifts = np.arange(-config.photo_search_px, config.photo_search_px + 1e-9,
+                       config.photo_search_step)
+    def align(start: np.ndarray, levels: tuple[int, ...] | None = None) -> tuple:
+        return appearance.align(start, tpl, frame, mask, config.photo_iterations,
+                                config.border_px, levels)
+
+    refined, before, after, used = align(chained)
+    if after < config.photo_rekey:
+        # No close fit from the chain: search the shifts at the coarse level, and refine the
+        # best fully. A start away from the chain must win clearly (a ring pattern repeats
+        # along the shaft).
+        coarse = {float(shift): align(sim.translation(shift * axis) @ chained, (0,))
+                  for shift in shifts}
+        best = max(coarse, key=lambda k: coarse[k][2] - (config.photo_shift_margin if k else 0))
+        if best:
+            found = align(coarse[best][0])
+            if found[2] > after:
+                refined, _, after, used = found
+    moved = float(np.linalg.norm(
+        sim.apply(refined, tpl.points) - sim.apply(chained, tpl.points), axis=1).mean())
+    if after < config.photo_accept or after <= before or moved > config.photo_max_px:
+        return  # blurred, articulated or turned: the chain's transform stands, the key too
+    # The silhouette must agree: the texture may slide the tool along its shaft, where the
+    # outline is blind, but not off its outline (a tip moved off the mask's end).
+    key_mask = m.masks[i][tpl.frame]
+    points_key = sim.outline_points(key_mask, config.border_px, config.outline_points)
+    points_t = sim.outline_points(mask, config.border_px, config.outline_points)
+    field_key, _ = sim.distance_field(key_mask, config.chamfer_truncate)
+    field_t, _ = sim.distance_field(mask, config.chamfer_truncate)
+
+    def outline_cost(transform: np.ndarray) -> float:
+        return sim.chamfer_cost(transform, points_key, field_t, points_t, field_key,
+                                config.border_px)
+
+    if outline_cost(refined) > outline_cost(chained) + config.flow_chamfer_slack:
+        return
+    transforms[t] = refined @ transforms[tpl.frame]
+    if after < config.photo_rekey:
+        # The appearance is drifting away from the key's (a jaw opening, the shaft rolling):
+        # move the key here, where the alignment still holds, and only to a frame about as
+        # sharp as the key (a blurred one has fewer textured pixels).
+        fresh = new_template()
+        if fresh is not None and len(fresh.points) >= 0.8 * used:
+            state.templates[i] = fresh
+
+
+def _flow_fit(mask: np.ndarray, flow: np.ndarray, back: np.ndarray, config: ToolMotionConfig):
+    """:func:`~tapkit.tools.similarity.fit_flow_similarity` with the config's options."""
+    return sim.fit_flow_similarity(mask, flow, back, config.erode_px, config.flow_stride,
+                                   config.ransac_px)
 
 
 def _warp(mask: np.ndarray, transform: np.ndarray) -> np.ndarray:
@@ -351,8 +465,7 @@ def _moved_back(motion: ToolMotion, i: int, t: int, backward: np.ndarray,
         guesses.append(transforms[t] @ np.linalg.inv(transforms[t + 1]))
     elif t + 2 < len(transforms) and np.isfinite(transforms[t + 2, 0, 0]):
         guesses.append(transforms[t + 1] @ np.linalg.inv(transforms[t + 2]))
-    back_fit, _ = sim.fit_flow_similarity(mask, backward[t], forward[t], config.erode_px,
-                                          config.flow_stride, config.ransac_px)
+    back_fit, _ = _flow_fit(mask, backward[t], forward[t], config)
     if back_fit is not None:
         guesses.append(back_fit)
     return np.any([mask] + [_warp(mask, g) for g in guesses], axis=0)
@@ -365,8 +478,7 @@ def _grow_back(motion: ToolMotion, i: int, t: int, grown: np.ndarray, forward: n
     was_present = bool(np.isfinite(transforms[t, 0, 0]))
     nxt = t + 2 < len(transforms) and np.isfinite(transforms[t + 2, 0, 0])
     velocity = transforms[t + 2] @ np.linalg.inv(transforms[t + 1]) if nxt else sim.IDENTITY
-    flow_fit, share = sim.fit_flow_similarity(grown, forward[t], backward[t], config.erode_px,
-                                              config.flow_stride, config.ransac_px)
+    flow_fit, share = _flow_fit(grown, forward[t], backward[t], config)
     step, cost, source = _step(grown, motion.masks[i][t + 1], flow_fit, share, velocity, config)
     new_t = np.linalg.inv(step) @ transforms[t + 1]
     if was_present:
@@ -377,6 +489,8 @@ def _grow_back(motion: ToolMotion, i: int, t: int, grown: np.ndarray, forward: n
     else:
         motion.uncertainty[i][t], motion.source[i][t] = 0.0, FIRST
     transforms[t] = new_t
+    if motion.steps:
+        motion.steps[i][t + 1] = step
     motion.masks[i][t] = grown
     motion.uncertainty[i][t + 1], motion.source[i][t + 1] = cost, source
 
@@ -398,6 +512,17 @@ def _realign_to_key(state: _State, i: int, t: int, config: ToolMotionConfig) -> 
     if after < before - 0.1:
         m.transforms[i][t] = direct @ m.transforms[i][key]
     state.key[i] = t
+
+
+def _principal_axis(mask: np.ndarray) -> np.ndarray:
+    """float64 [2]: the unit direction of a mask's largest spread (an instrument's shaft)."""
+    ys, xs = np.nonzero(mask)
+    if len(xs) < 3:
+        return np.array([1.0, 0.0])
+    d = np.stack([xs, ys], axis=1).astype(np.float64)
+    d -= d.mean(axis=0)
+    _, vectors = np.linalg.eigh(d.T @ d)
+    return vectors[:, 1]
 
 
 def _centroid(mask: np.ndarray) -> np.ndarray:

@@ -83,6 +83,7 @@ def carry_with_parts(
         while 0 <= frame + direction < len(transforms) and present[frame + direction]:
             nxt = frame + direction
             step = transforms[nxt] @ np.linalg.inv(transforms[frame])
+            flow_step = _flow_step(motion, instance, frame, nxt, step)
             pair = min(frame, nxt)
             flow, check = (forward[pair], backward[pair]) if direction > 0 else (
                 backward[pair], forward[pair])
@@ -90,12 +91,26 @@ def carry_with_parts(
             trusted = source[max(frame, nxt)] == FLOW or not config.part_needs_flow_step
             moved = sim.apply(step, current)
             if trusted:
-                moved += on_part * _articulation(current, parts.at(frame), step, flow, check,
-                                                 config)
+                moved += on_part * _articulation(current, parts.at(frame), flow_step, flow,
+                                                 check, config)
             current = moved
             frame = nxt
             out[:, frame] = current
     return out.astype(np.float32), present
+
+
+def _flow_step(motion: ToolMotion, instance: int, frame: int, nxt: int,
+               step: np.ndarray) -> np.ndarray:
+    """The step frame -> nxt as the flow or outline estimated it, before the texture's drift
+    correction (:attr:`ToolMotion.steps`): the residual flow is measured against it, so that
+    it adds the articulation and not the flow's own drift the correction removed."""
+    steps = motion.steps.get(instance)
+    if steps is None:
+        return step
+    raw = steps[nxt] if nxt > frame else steps[frame]
+    if not np.isfinite(raw[0, 0]):
+        return step
+    return raw if nxt > frame else np.linalg.inv(raw)
 
 
 class _PartMasks:

@@ -79,9 +79,12 @@ class ToolChainConfig(ComponentConfig):
     flow chain on tissue-only flow, occlusion from the tool masks' depth order (issue 13)."""
 
     name: str = "tool_chain"
-    # The tool-motion estimate; articulating parts on (tapkit.tools.parts): tools AJ 24.1 ->
-    # 27.8 on the 4 dev clips, 26.2 -> 28.4 on 6 held-out ones, tissue identical (docs/results.md).
-    motion: ToolMotionConfig = field(default_factory=lambda: ToolMotionConfig(parts=True))
+    # The tool-motion estimate, with the drift correction by the instruments' texture and
+    # without articulating parts (tapkit.tools.parts, motion.parts=true): with the correction
+    # the parts' accumulated residual flow brings the drift back -- tools AJ 43.7 without parts
+    # and 35.2 with them on the bench's 9 clips, 44.3 and 39.6 on 10 held-out clips (without
+    # the correction, with parts: 37.9 and 35.7; docs/results.md).
+    motion: ToolMotionConfig = field(default_factory=ToolMotionConfig)
     query_radius_px: int = 2  # a query this close to an instance's mask is on that instrument
     tool_occlusion_px: int = 2  # a tool point off its instance's mask grown by this is hidden (-1: off)
     tissue_occlusion_px: int = 1  # a tissue point on the tool mask shrunk by this is hidden

@@ -110,9 +110,9 @@ class ToolChainTracker(Tracker):
             with inputs.stage("flow"):
                 forward, backward = adjacent_flows(flow, clip.frames, self.config.batch_pairs)
         with inputs.stage("tool_motion"):
-            motion = estimate_tool_motion(masks, forward, backward, self.config.motion)
-        return self.track_with(queries, masks, forward, backward, motion, pair_flow,
-                               np.asarray(clip.frames))
+            frames = np.asarray(clip.frames)
+            motion = estimate_tool_motion(masks, forward, backward, self.config.motion, frames)
+        return self.track_with(queries, masks, forward, backward, motion, pair_flow, frames)
 
     def track_with(
         self,
