@@ -81,8 +81,8 @@ class ToolChainConfig(ComponentConfig):
     name: str = "tool_chain"
     # The tool-motion estimate, with the drift correction by the instruments' texture and
     # without articulating parts (tapkit.tools.parts, motion.parts=true): with the correction
-    # the parts' accumulated residual flow brings the drift back -- tools AJ 43.7 without parts
-    # and 35.2 with them on the bench's 9 clips, 44.3 and 39.6 on 10 held-out clips (without
+    # the parts' accumulated residual flow brings the drift back -- tools AJ 43.4 without parts
+    # and 38.5 with them on the bench's 9 clips, 44.1 and 39.4 on 10 held-out clips (without
     # the correction, with parts: 37.9 and 35.7; docs/results.md).
     motion: ToolMotionConfig = field(default_factory=ToolMotionConfig)
     query_radius_px: int = 2  # a query this close to an instance's mask is on that instrument
