@@ -175,3 +175,93 @@ def align(
                 break
     after, used = score(current, finest)
     return current, before, after, used
+
+
+def point_templates(frame: Frame, xy: np.ndarray, mask: np.ndarray, radius: int,
+                    level: int = -1) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each point's disc of grey levels in its query frame, on the instrument only.
+
+    Args:
+        frame: the query frame's :class:`Frame`; xy: float [N, 2] (x, y) query positions;
+        mask: bool [H, W] the instrument's mask there; radius: the disc's radius, px.
+
+    Returns:
+        offsets float64 [K, 2] of the disc, values float32 [N, K], on bool [N, K] (the sample
+        is on the mask and in the frame).
+    """
+    height, width = mask.shape
+    r = int(radius)
+    grid = np.stack(np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1)), -1).reshape(-1, 2)
+    offsets = grid[(grid**2).sum(1) <= r * r].astype(np.float64)
+    q = np.asarray(xy, np.float64)[:, None] + offsets[None]
+    px = np.rint(q).astype(np.int64)
+    inside = (px[..., 0] >= 0) & (px[..., 0] < width) & (px[..., 1] >= 0) & (px[..., 1] < height)
+    px = np.where(inside[..., None], px, 0)
+    on = inside & mask[px[..., 1], px[..., 0]]
+    values = sim.bilinear(frame.grey[level], q.reshape(-1, 2)).reshape(q.shape[:2])
+    return offsets, values.astype(np.float32), on
+
+
+def refine_points(
+    frame: Frame,
+    start: np.ndarray,
+    linear: np.ndarray,
+    offsets: np.ndarray,
+    values: np.ndarray,
+    on: np.ndarray,
+    valid: np.ndarray,
+    iterations: int,
+    level: int = -1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Translate each point's query-frame disc to where it matches in this frame.
+
+    Lucas-Kanade on translation only, all points at once, with the disc turned and scaled
+    by the instrument's own motion (``linear``) so that a rotating tool costs nothing; the
+    residual is of zero-mean, unit-variance samples.
+
+    Args:
+        frame: this frame's :class:`Frame`; start: float [N, 2] the carried positions;
+        linear: float [N, 2, 2] each point's instrument motion from its query frame (the
+            similarity's linear part); offsets, values, on: :func:`point_templates`;
+        valid: bool [H, W], where a disc sample may land (the instrument's mask here).
+
+    Returns:
+        float64 [N, 2] the refined positions and float64 [N] their ZNCC with the template
+        (0 where fewer than half the disc could be compared).
+    """
+    height, width = valid.shape
+    current = np.asarray(start, np.float64).copy()
+    turned = np.einsum("nij,kj->nki", linear, offsets)  # [N, K, 2]
+    grey, grad = frame.grey[level], frame.grad[level]
+    enough = np.zeros(len(current), bool)
+    for _ in range(iterations):
+        q = current[:, None] + turned
+        px = np.clip(np.rint(q).astype(np.int64), 0, [width - 1, height - 1])
+        use = on & valid[px[..., 1], px[..., 0]]
+        use &= (q[..., 0] >= 0) & (q[..., 0] <= width - 1) & (q[..., 1] >= 0) & (q[..., 1] <= height - 1)
+        enough = use.sum(1) >= 0.5 * on.sum(1).clip(min=1)
+        b = sim.bilinear(grey, q.reshape(-1, 2)).reshape(use.shape)
+        g = sim.bilinear(grad, q.reshape(-1, 2)).reshape(*use.shape, 2)
+        w = use.astype(np.float64)
+        n = w.sum(1).clip(min=1)
+        mb, ma = (w * b).sum(1) / n, (w * values).sum(1) / n
+        sb = np.sqrt((w * (b - mb[:, None]) ** 2).sum(1) / n).clip(min=1e-6)
+        sa = np.sqrt((w * (values - ma[:, None]) ** 2).sum(1) / n).clip(min=1e-6)
+        r = (b - mb[:, None]) / sb[:, None] - (values - ma[:, None]) / sa[:, None]
+        j = g / sb[:, None, None]
+        j = j - ((w[..., None] * j).sum(1) / n[:, None])[:, None]
+        h = np.einsum("nk,nki,nkj->nij", w, j, j) + 1e-6 * np.eye(2)
+        rhs = np.einsum("nk,nki,nk->ni", w, j, r)
+        step = -np.linalg.solve(h, rhs[..., None])[..., 0]
+        step[~enough] = 0.0
+        current += np.clip(step, -2.0, 2.0)
+        if np.abs(step).max(initial=0.0) < 0.01:
+            break
+    q = current[:, None] + turned
+    px = np.clip(np.rint(q).astype(np.int64), 0, [width - 1, height - 1])
+    use = on & valid[px[..., 1], px[..., 0]]
+    b = sim.bilinear(grey, q.reshape(-1, 2)).reshape(use.shape)
+    score = np.array([zncc(b[k][use[k]], values[k][use[k]]) if use[k].sum() >= 8 else 0.0
+                      for k in range(len(current))])
+    score[~enough] = 0.0
+    return current, score

@@ -5,9 +5,12 @@ mask at its query frame) moves with that instrument's 2-D similarity motion
 (:func:`tapkit.tools.motion.estimate_tool_motion`), forwards and backwards in time, so a point
 that enters at the border or is smeared by blur is carried by the whole instrument's motion
 and not by the texture at its pixel. It is occluded where its instrument is absent, where it
-leaves the frame, or where it falls off its instrument's mask (hidden by another one). With
-``motion.parts`` on, a point on the mask also follows its part's residual flow where that is
-reliable (:mod:`tapkit.tools.parts`), so a jaw or wrist point keeps up with the articulation.
+leaves the frame, or where it falls off its instrument's mask (hidden by another one). Each
+carried position is then refined onto where the point's own query-frame disc matches, within
+a few px (``point_refine``, :func:`tapkit.tools.appearance.refine_points`), so a jaw or wrist
+point keeps up with the articulation without a chain that could drift. With ``motion.parts``
+on (off by default), a point on the mask also follows its part's residual flow where that is
+reliable (:mod:`tapkit.tools.parts`).
 
 A query on tissue is carried by MFT (``tissue=mft``, the default; :mod:`tapkit.trackers.mft`:
 the best of several flow chains, from reference frames 1, 2, 4, ... back) or by the flow chain
@@ -26,6 +29,7 @@ import numpy as np
 
 from tapkit.components.tracker import Tracker, TrackInputs
 from tapkit.errors import ConfigError
+from tapkit.tools import appearance
 from tapkit.tools.motion import ToolMotion, estimate_tool_motion
 from tapkit.tools.parts import carry_with_parts
 from tapkit.trackers.config import ToolChainConfig
@@ -160,7 +164,48 @@ class ToolChainTracker(Tracker):
                     hidden |= off & present[None, :]
                 hidden[:, t] = False
                 score[sub] = np.where(hidden, 2.0, 0.0)
+        if self.config.point_refine and frames is not None and (instance > 0).any():
+            self._refine_tool_points(queries, instance, motion, frames, xy, score)
         return Tracks(xy=xy, occluded=score > 1.0, occlusion_score=score)
+
+    def _refine_tool_points(self, queries: Queries, instance: np.ndarray, motion: ToolMotion,
+                            frames: np.ndarray, xy: np.ndarray, score: np.ndarray) -> None:
+        """Move each visible tool point onto where its query-frame disc matches, near where its
+        instrument carried it (in place): a jaw or wrist point follows its part, which one
+        similarity per instrument cannot; never chained, so it cannot drift."""
+        cfg = self.config
+        groups = []
+        for k in np.unique(instance[instance > 0]):
+            rows = np.flatnonzero(instance == k)
+            for t in np.unique(queries.t[rows]):
+                sub = rows[queries.t[rows] == t]
+                groups.append((int(k), int(t), sub))
+        templates = {}
+        for k, t, sub in groups:
+            query = appearance.prepare(frames[t])
+            offsets, values, on = appearance.point_templates(
+                query, queries.xy[sub], motion.masks[k][t], cfg.point_radius_px)
+            # A flat disc (a plain shaft) says nothing: those points keep the carried track.
+            spread = np.array([values[n][on[n]].std() if on[n].sum() >= 8 else 0.0
+                               for n in range(len(sub))])
+            templates[(k, t)] = (offsets, values, on, spread >= cfg.point_min_std)
+        for f in range(len(frames)):
+            frame = None
+            for k, t, sub in groups:
+                offsets, values, on, textured = templates[(k, t)]
+                transforms = motion.transforms[k]
+                pick = textured & (score[sub, f] <= 1.0)
+                if f == t or not np.isfinite(transforms[f, 0, 0]) or not pick.any():
+                    continue
+                frame = frame if frame is not None else appearance.prepare(frames[f])
+                rows = sub[pick]
+                linear = (transforms[f] @ np.linalg.inv(transforms[t]))[:2, :2]
+                refined, match = appearance.refine_points(
+                    frame, xy[rows, f], np.repeat(linear[None], len(rows), 0), offsets,
+                    values[pick], on[pick], motion.masks[k][f], cfg.point_iterations)
+                moved = np.linalg.norm(refined - xy[rows, f], axis=1)
+                keep = (match >= cfg.point_accept) & (moved <= cfg.point_max_px)
+                xy[rows[keep], f] = refined[keep]
 
     def _track_tissue(
         self,

@@ -110,3 +110,27 @@ class TestDriftCorrection:
         frames, masks, forward, backward, _ = sliding_band(4, 2.0, 1.0)
         with pytest.raises(DataError, match="frames"):
             estimate_tool_motion(masks, forward, backward, ToolMotionConfig(), frames[:, :50])
+
+
+class TestPointRefinement:
+    def test_a_disc_is_found_where_its_part_moved(self):
+        frames, masks, *_ = sliding_band(2, 1.5, 1.0)
+        first, second = appearance.prepare(frames[0]), appearance.prepare(frames[1])
+        xy = np.array([[60.0, 47.0], [100.0, 50.0]])
+        offsets, values, on = appearance.point_templates(first, xy, masks[0], 5)
+        assert on.all()
+        refined, match = appearance.refine_points(second, xy, np.repeat(np.eye(2)[None], 2, 0),
+                                                  offsets, values, on, masks[1], 10)
+        np.testing.assert_allclose(refined, xy + [1.5, 0.0], atol=0.1)
+        assert (match > 0.98).all()
+
+    def test_a_disc_off_the_instrument_is_not_compared(self):
+        frames, masks, *_ = sliding_band(2, 1.0, 1.0)
+        first, second = appearance.prepare(frames[0]), appearance.prepare(frames[1])
+        xy = np.array([[60.0, 47.0]])
+        offsets, values, on = appearance.point_templates(first, xy, masks[0], 5)
+        nowhere = np.zeros_like(masks[1])
+        refined, match = appearance.refine_points(second, xy, np.eye(2)[None], offsets, values,
+                                                  on, nowhere, 10)
+        np.testing.assert_allclose(refined, xy)
+        assert match[0] == 0.0

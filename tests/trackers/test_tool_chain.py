@@ -170,3 +170,39 @@ def test_no_masks_is_a_clear_error():
                          run_dir=None)  # what a run with mask=none hands the tracker
     with pytest.raises(ConfigError, match="mask=none"):
         ToolChainTracker(ToolChainConfig()).track(inputs, Queries(t=[0], xy=[[0.0, 0.0]]))
+
+
+def test_a_point_on_an_articulating_part_follows_its_texture():
+    """A textured block (a jaw) inside a still instrument shifts 0.5 px a frame: the
+    instrument's motion says still, the point's own disc says where the jaw went."""
+    import cv2
+
+    num_frames, height, width = 7, 96, 160
+    rng = np.random.default_rng(3)
+
+    def blobs(shape):
+        b = cv2.GaussianBlur(rng.random(shape).astype(np.float32), (0, 0), 2.0)
+        return (128 + 50 * (b - b.mean()) / b.std()).clip(0, 255).astype(np.uint8)
+
+    band, block = blobs((24, width)), blobs((40, 40))
+    frames = np.full((num_frames, height, width, 3), 90, np.uint8)
+    for t in range(num_frames):
+        frames[t, 36:60] = band[..., None]
+        dy = 0.5 * t  # the jaw moves down inside the band, sub-pixel
+        moved = cv2.warpAffine(block, np.float32([[1, 0, 0], [0, 1, dy]]), (40, 40))
+        frames[t, 40:56, 100:116] = moved[10:26, 10:26, None]
+    masks = np.zeros((num_frames, height, width), bool)
+    masks[:, 36:60] = True
+    forward = np.zeros((num_frames - 1, height, width, 2), np.float32)
+    backward = forward.copy()
+    queries = Queries(t=[0], xy=[[108.0, 47.0]])
+    truth = np.array([108.0, 47.0 + 0.5 * (num_frames - 1)])
+    ends = {}
+    for refine in (False, True):
+        config = ToolChainConfig(point_refine=refine)
+        motion = estimate_tool_motion(masks, forward, backward, config.motion, frames)
+        tracks = ToolChainTracker(config).track_with(queries, masks, forward, backward, motion,
+                                                     frames=frames)
+        ends[refine] = np.abs(tracks.xy[0, -1] - truth).max()
+        assert not tracks.occluded[0].any()
+    assert ends[False] > 2.5 and ends[True] < 0.5
