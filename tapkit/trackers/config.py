@@ -87,12 +87,12 @@ class ToolChainConfig(ComponentConfig):
     motion: ToolMotionConfig = field(default_factory=ToolMotionConfig)
     # Tool points refined onto their query-frame disc near where their instrument carries them
     # (tapkit.tools.appearance.refine_points): the articulation without a chain.
-    point_refine: bool = True
+    point_refine: bool = True  # off: tool points keep the carried positions
     point_radius_px: int = 5  # the disc compared
     point_min_std: float = 0.03  # a disc flatter than this (grey std, in [0, 1]) is not refined
     point_accept: float = 0.9  # the refined disc must correlate this well (ZNCC) ...
     point_max_px: float = 4.0  # ... within this of the carried position
-    point_iterations: int = 10
+    point_iterations: int = 10  # Lucas-Kanade iterations per point and frame
     query_radius_px: int = 2  # a query this close to an instance's mask is on that instrument
     tool_occlusion_px: int = 2  # a tool point off its instance's mask grown by this is hidden (-1: off)
     tissue_occlusion_px: int = 1  # a tissue point on the tool mask shrunk by this is hidden
