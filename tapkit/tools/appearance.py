@@ -14,8 +14,8 @@ the key frame's textured mask pixels against the frame, and kept when the aligne
 correlates well (zero-mean normalised cross-correlation) -- the correction of "the template
 update problem" (Matthews, Ishikawa and Baker, PAMI 2004): align to the last key, which
 moves only when the appearance has changed, not to the previous frame. A blurred frame
-correlates badly and keeps its chained transform; the key frame is moved to a sharp frame
-whose best alignment no longer correlates well (articulated jaws, a roll of the shaft).
+correlates badly and keeps its chained transform; the key frame is moved only to a sharp frame
+whose alignment still holds but correlates less well (articulated jaws, a roll of the shaft).
 """
 
 from __future__ import annotations
@@ -38,7 +38,7 @@ class Frame:
 
     grey: list[np.ndarray]
     grad: list[np.ndarray]
-    texture: np.ndarray  # float32 [H, W], :func:`tapkit.tools.similarity.texture`
+    texture: np.ndarray  # float32 [H, W]: the structure tensor's smaller eigenvalue (5 x 5)
 
 
 def prepare(frame: np.ndarray) -> Frame:

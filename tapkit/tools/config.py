@@ -30,7 +30,7 @@ class ToolMotionConfig:
     photo_texture_min: float = 1e-3  # template pixels: structure-tensor min eigenvalue at least this
     photo_points: int = 1500  # at most this many template pixels, spread evenly
     photo_accept: float = 0.85  # a refinement is kept when the aligned texture correlates this well
-    photo_rekey: float = 0.92  # the key frame moves to a frame that correlates less than this
+    photo_rekey: float = 0.92  # below this the shaft is searched, and an accepted frame becomes the key
     photo_max_px: float = 24.0  # nor when it moves the template points by more than this on average
     photo_search_px: float = 18.0  # alignments start from shifts along the shaft up to this ...
     photo_search_step: float = 6.0  # ... this far apart (one alignment reaches a few px)

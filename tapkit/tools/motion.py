@@ -277,20 +277,20 @@ def _realign_photometric(state: _State, i: int, t: int, frame: appearance.Frame,
         return
     transforms = m.transforms[i]
     chained = transforms[t] @ np.linalg.inv(transforms[tpl.frame])
-    # The chain drifts along the shaft (the outline cannot see that slide, blurred steps
-    # underestimate it), further than one alignment's reach: start from shifts along the axis.
-    axis = _principal_axis(mask)
-    shifts = np.arange(-config.photo_search_px, config.photo_search_px + 1e-9,
-                       config.photo_search_step)
+
     def align(start: np.ndarray, levels: tuple[int, ...] | None = None) -> tuple:
         return appearance.align(start, tpl, frame, mask, config.photo_iterations,
                                 config.border_px, levels)
 
     refined, before, after, used = align(chained)
     if after < config.photo_rekey:
-        # No close fit from the chain: search the shifts at the coarse level, and refine the
-        # best fully. A start away from the chain must win clearly (a ring pattern repeats
-        # along the shaft).
+        # No close fit from the chain, which drifts along the shaft (the outline cannot see
+        # that slide, blurred steps underestimate it) further than one alignment's reach:
+        # search shifts along the axis at the coarse level, and refine the best fully. A start
+        # away from the chain must win clearly (a ring pattern repeats along the shaft).
+        axis = _principal_axis(mask)
+        shifts = np.arange(-config.photo_search_px, config.photo_search_px + 1e-9,
+                           config.photo_search_step)
         coarse = {float(shift): align(sim.translation(shift * axis) @ chained, (0,))
                   for shift in shifts}
         best = max(coarse, key=lambda k: coarse[k][2] - (config.photo_shift_margin if k else 0))
@@ -489,8 +489,7 @@ def _grow_back(motion: ToolMotion, i: int, t: int, grown: np.ndarray, forward: n
     else:
         motion.uncertainty[i][t], motion.source[i][t] = 0.0, FIRST
     transforms[t] = new_t
-    if motion.steps:
-        motion.steps[i][t + 1] = step
+    motion.steps[i][t + 1] = step
     motion.masks[i][t] = grown
     motion.uncertainty[i][t + 1], motion.source[i][t + 1] = cost, source
 

@@ -131,7 +131,8 @@ class ToolChainTracker(Tracker):
         """Track from precomputed masks bool [T, H, W], adjacent flows [T-1, H, W, 2] each
         direction and the tool-motion estimate; with ``tissue=mft`` also ``pair_flow(i, j)``,
         the flows of :func:`tapkit.trackers.mft.needed_pairs`, and the uint8 [T, H, W, 3]
-        frames for MFT's appearance check (None: no check)."""
+        frames for MFT's appearance check and the tool points' refinement (None: neither;
+        :meth:`track` always passes them)."""
         num_frames, height, width = masks.shape
         instance = motion.instance_at(queries.t, queries.xy, self.config.query_radius_px)
         xy = np.zeros((len(queries), num_frames, 2), np.float32)
@@ -181,8 +182,10 @@ class ToolChainTracker(Tracker):
                 sub = rows[queries.t[rows] == t]
                 groups.append((int(k), int(t), sub))
         templates = {}
-        for k, t, sub in groups:
-            query = appearance.prepare(frames[t])
+        query, query_frame = None, None
+        for k, t, sub in sorted(groups, key=lambda g: g[1]):
+            if t != query_frame:  # each query frame prepared once; not kept (long clips)
+                query, query_frame = appearance.prepare(frames[t]), t
             offsets, values, on = appearance.point_templates(
                 query, queries.xy[sub], motion.masks[k][t], cfg.point_radius_px)
             # A flat disc (a plain shaft) says nothing: those points keep the carried track.
