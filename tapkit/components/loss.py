@@ -120,9 +120,10 @@ class LossTerm(ABC):
         """Whether the term can be computed on these inputs (e.g. the run has tool masks)."""
         return not self.needs_masks or inputs.batch.tool_field_j is not None
 
-    def prepare(self, supervision: Any) -> dict[str, Any] | None:
+    def prepare(self, supervision: Any, frames: Any = None) -> dict[str, Any] | None:
         """Precompute, once before training, what the term needs from the clip's supervision
-        (flows, masks: :class:`~tapkit.preprocess.supervision.Supervision`), e.g. an estimate
+        (flows, masks: :class:`~tapkit.preprocess.supervision.Supervision`) and its frames
+        (uint8 [T, H, W, 3] RGB at the supervision's resolution, or None), e.g. an estimate
         every step reads. The TTO tracker calls it for every enabled term. Returns what
         metrics.json's ``runtime.loss.<name>`` records (None: nothing); by default nothing."""
         return None

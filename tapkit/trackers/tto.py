@@ -103,7 +103,8 @@ class TTOTracker(Tracker):
         ``runtime.loss``."""
         terms = [term for term in inputs.components["loss"] if term.enabled()]
         with inputs.stage("prepare_terms"):
-            done = {term.name: term.prepare(inputs.supervision) for term in terms}
+            done = {term.name: term.prepare(inputs.supervision, inputs.clip.frames)
+                    for term in terms}
         done = {name: record for name, record in done.items() if record is not None}
         if done:
             inputs.runtime["loss"] = done

@@ -149,7 +149,7 @@ class ToolMotionTerm(LossTerm):
     estimate's uncertainty. The estimate is made once, in :meth:`prepare`, from the run's
     tool masks and adjacent flows: flow RANSAC where most flow inside the mask agrees, the
     outline alignment of the masks where it does not (blur), so the term holds where flow
-    fails. Skipped in a run without tool masks."""
+    fails; its drift is corrected against key frames by the instruments' texture. Skipped in a run without tool masks."""
 
     needs_masks = True
 
@@ -177,8 +177,10 @@ class ToolMotionTerm(LossTerm):
             "median_step_uncertainty_px": round(float(np.median(steps)), 3) if len(steps) else 0,
         }
 
-    def prepare(self, supervision) -> dict:
-        """Estimate the instruments' motion from the supervision's masks and adjacent flows."""
+    def prepare(self, supervision, frames=None) -> dict:
+        """Estimate the instruments' motion from the supervision's masks and adjacent flows,
+        and, given the frames (uint8 [T, H, W, 3]), correct its drift by the instruments'
+        texture (``motion.photometric``), as ``+method=tool_chain`` does."""
         import time
 
         from tapkit.errors import DataError
@@ -198,7 +200,7 @@ class ToolMotionTerm(LossTerm):
         forward = np.stack([supervision.flow(t, t + 1).flow for t in range(num_frames - 1)])
         backward = np.stack([supervision.flow(t + 1, t).flow for t in range(num_frames - 1)])
         motion = estimate_tool_motion(np.asarray(masks, bool), forward, backward,
-                                      self.config.motion)
+                                      self.config.motion, frames)
         record = self.set_motion(motion)
         record["seconds"] = round(time.perf_counter() - started, 2)
         return record
