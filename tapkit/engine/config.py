@@ -214,6 +214,7 @@ class ToolMotionTermConfig(RampedTermConfig):
     value: float = 0.0  # weight (pixels, like the flow loss; off unless a run sets it)
     sigma_px: float = 8.0  # accumulated outline uncertainty (px) at which a target weighs 1/2
     mask_tolerance_px: int = 2  # a target within this of its instrument's mask at j is on it
+    interior_px: int = 0  # only points this far inside their instrument's mask at i (0: all)
     max_interval: int | None = None  # only pairs with |i - j| <= this (null: every pair)
     # The term as an initialisation (measured no better: docs/results.md).
     fade_start: float | None = None  # fraction of train.steps where the weight starts to fade (null: never)
@@ -231,6 +232,9 @@ class ToolMotionTermConfig(RampedTermConfig):
         if int(self.mask_tolerance_px) < 0:
             raise ValueError(f"mask_tolerance_px={self.mask_tolerance_px} is not allowed: it "
                              "must be >= 0 (px)")
+        if int(self.interior_px) < 0:
+            raise ValueError(f"interior_px={self.interior_px} is not allowed: it must be >= 0 "
+                             "(px inside the instrument's mask, e.g. 3; 0 for every mask pixel)")
         if self.max_interval is not None and int(self.max_interval) < 1:
             raise ValueError(f"max_interval={self.max_interval} is not allowed: it must be >= 1, "
                              "or null for every pair the sampler draws")

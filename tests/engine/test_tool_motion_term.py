@@ -193,6 +193,7 @@ def test_max_interval_limits_the_supervised_pairs():
     ({"sigma_px": 0.0}, "loss.tool_motion.sigma_px"),
     ({"sigma_px": -2.0}, "loss.tool_motion.sigma_px"),
     ({"mask_tolerance_px": -1}, "loss.tool_motion.mask_tolerance_px"),
+    ({"interior_px": -1}, "loss.tool_motion.interior_px"),
     ({"max_interval": 0}, "loss.tool_motion.max_interval"),
     ({"fade_start": 0.5}, "loss.tool_motion.fade_start"),
     ({"fade_start": 0.7, "fade_end": 0.5}, "loss.tool_motion.fade_start"),
@@ -255,6 +256,55 @@ def test_prepare_needs_adjacent_flows():
     motion = box_motion([np.eye(3)] * 3)
     with pytest.raises(DataError, match="adjacent frames 1 and 2"):
         term().prepare(FakeSupervision(motion, np.zeros(2), gap=(1, 2)))
+
+
+class ArraySupervision:
+    """What :meth:`prepare` reads, from arrays: masks bool [T, H, W] and adjacent flows."""
+
+    def __init__(self, masks, forward, backward):
+        self.masks, self.forward, self.backward = masks, forward, backward
+        self.num_frames, self.height, self.width = masks.shape
+
+    def has_flow(self, i, j):
+        return abs(i - j) == 1
+
+    def flow(self, i, j):
+        from types import SimpleNamespace
+
+        return SimpleNamespace(flow=self.forward[i] if j == i + 1 else self.backward[j])
+
+
+def test_given_the_frames_the_targets_follow_the_texture_where_the_flow_falls_short():
+    """A textured band slides along itself at 4 px a frame, its outline blind to the slide and
+    its flow 10 % short: without the frames the targets drift by that 10 %, with them the
+    texture holds them to the truth (the estimate's drift correction, as tool_chain's)."""
+    from tests.tools.test_appearance import sliding_band
+
+    frames, masks, forward, backward, offsets = sliding_band(12, 4.0, 0.9)
+    supervision = ArraySupervision(masks, forward, backward)
+    xy = torch.tensor([[[30.0, 44.0], [50.0, 50.0]]])
+    errors = {}
+    for given in (None, frames):
+        made = term()
+        assert made.prepare(supervision, given)["ran"] is True
+        got, weight = correspondences(made.targets, torch.tensor([0]), torch.tensor([11]),
+                                      xy, 8.0)
+        assert bool((weight > 0).all())
+        errors[given is None] = float((got[0, :, 0] - (xy[0, :, 0] + offsets[11])).abs().max())
+    assert errors[True] > 3.0  # 10 % of 44 px, summed over the steps
+    assert errors[False] < 0.5
+
+
+def test_an_interior_margin_leaves_the_rim_of_the_mask_unsupervised():
+    steps = [np.eye(3), similarity(0.0, 1.0, 3.0, 0.0)]
+    targets = motion_targets(box_motion(steps), tolerance_px=2, interior_px=2)
+    # The box is x in (12, 28), y in (13, 23) at frame 0: 14 and 26 are in its 2 px rim.
+    xy = torch.tensor([[[20.0, 18.0], [14.0, 18.0], [26.0, 18.0], [20.0, 14.0]]])
+    _, weight = correspondences(targets, torch.tensor([0]), torch.tensor([1]), xy, 8.0)
+    assert weight[0].tolist() == [1.0, 0.0, 0.0, 0.0]
+    _, everywhere = correspondences(motion_targets(box_motion(steps), 2), torch.tensor([0]),
+                                    torch.tensor([1]), xy, 8.0)
+    assert bool((everywhere[0] > 0).all())
 
 
 def test_a_test_preset_run_records_the_term(host, tmp_path):

@@ -60,12 +60,15 @@ class MotionTargets:
         return MotionTargets(**{f.name: getattr(self, f.name).to(device) for f in fields(self)})
 
 
-def motion_targets(motion, tolerance_px: int = 2) -> MotionTargets:
+def motion_targets(motion, tolerance_px: int = 2, interior_px: int = 0) -> MotionTargets:
     """Tensors of a tool-motion estimate.
 
     Args:
         motion: :class:`~tapkit.tools.motion.ToolMotion` (instance ids 1..K).
         tolerance_px: a mapped point within this of its instance's mask at frame j is on it.
+        interior_px: only points at least this far inside their instance's mask at frame i
+            are supervised (``owner`` is 0 in the rim): a rim pixel may be tissue the mask
+            took in, and its target would drag the tissue beside the instrument.
 
     Raises:
         DataError: more than :data:`MAX_INSTANCES` instances, or masks of unequal shapes.
@@ -88,6 +91,7 @@ def motion_targets(motion, tolerance_px: int = 2) -> MotionTargets:
     owner_area = np.full((num_frames, height, width), np.inf, np.float32)
     near = np.zeros((num_frames, height, width), np.int64)
     kernel = np.ones((2 * tolerance_px + 1,) * 2, np.uint8) if tolerance_px > 0 else None
+    inner = np.ones((2 * interior_px + 1,) * 2, np.uint8) if interior_px > 0 else None
     k1 = len(ids) + 1
     to_first = np.tile(np.eye(3, dtype=np.float64), (k1, num_frames, 1, 1))
     from_first = to_first.copy()
@@ -106,7 +110,9 @@ def motion_targets(motion, tolerance_px: int = 2) -> MotionTargets:
         steps = np.where(here, np.nan_to_num(motion.uncertainty[k], posinf=0.0), 0.0)
         drift[k] = np.cumsum(steps)
         area = masks.reshape(num_frames, -1).sum(1).astype(np.float32)[:, None, None]
-        smaller = masks & (area < owner_area)
+        owned = masks if inner is None else np.stack(
+            [cv2.erode(m.astype(np.uint8), inner).astype(bool) for m in masks])
+        smaller = owned & (area < owner_area)
         owner = np.where(smaller, k, owner)
         owner_area = np.where(smaller, area, owner_area)
         for t in np.flatnonzero(here):

@@ -165,7 +165,8 @@ class ToolMotionTerm(LossTerm):
         from tapkit.engine.losses.motion import motion_targets
         from tapkit.tools.motion import FLOW, OUTLINE
 
-        self.targets = motion_targets(motion, int(self.config.mask_tolerance_px))
+        self.targets = motion_targets(motion, int(self.config.mask_tolerance_px),
+                                      int(self.config.interior_px))
         self._on_device = {}
         steps = [u[(s == FLOW) | (s == OUTLINE)] for u, s in
                  zip(motion.uncertainty.values(), motion.source.values(), strict=True)]
