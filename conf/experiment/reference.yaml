@@ -50,6 +50,8 @@ loss:
     value: 0.0
     start: 0.0
     end: 0.0
+  tool_motion:                # no tool-motion term (tapkit's, not the paper's)
+    value: 0.0
 tracker:
   mask_occlusion: "off"       # occlusion from depth order only
   layered_lift: false         # queries lifted from the whole ray

@@ -39,13 +39,13 @@ loss:
     end: 0.0
     match_fraction: 0.25  # 64 of 256 points per pair are matches, as the reference
   # tapkit's tool-motion term (not the paper's; docs/methods.md): tool points go where their
-  # instrument's estimated 2-D motion (tapkit.tools, as +method=tool_chain) takes them.
-  # Off: at preset=fast it lifted tools AJ by 16-20 but cost tissue AJ 4-5 on the two clips
-  # measured (docs/results.md). Switch it on with loss.tool_motion.value=1.
+  # instrument's estimated 2-D motion (tapkit.tools, as +method=tool_chain, drift-corrected by
+  # the instruments' texture) takes them. From 30 % of the run, once the flow has laid out the
+  # scene: from the first step it cost tissue AJ on the clips measured (docs/results.md).
   tool_motion:
-    value: 0.0
-    start: 0.0
-    end: 0.0
+    value: 1.0
+    start: 0.3
+    end: 0.4
   flow:
     validity: and
   flow_grad:
@@ -59,6 +59,13 @@ loss:
     end: 0.1
 render:
   layered_correspondence: true
+# The depth/time affine before the couplings with one more layer (3 Linear layers, the
+# intended design's 2 + 1): an instrument's long moves (the tool-motion term) and the tissue's
+# small ones are per-frame affines apart in depth, which two layers blend into a shift of all
+# the tissue (docs/results.md). The reference's accidental 8: +experiment=reference. (A realnvp
+# option: with another deformation model, drop it with ~deformation.affine_layers.)
+deformation:
+  affine_layers: 3
 tracker:
   # Instruments are in front of the tissue: tissue predicted on a tool is hidden by it
   # (tapkit.engine.occlusion; the reference has only the depth-order test).

@@ -37,6 +37,7 @@ def test_omnimotion(composer):
     assert (cfg.mask.name, cfg.matcher.name, cfg.rigidity.name) == ("none", "none", "none")
     assert _weights(cfg) == (0.0, 0.0, 0.0)
     assert cfg.deformation.name == "realnvp"
+    assert cfg.get("deformation").get("affine_layers", 2) == 2  # OmniMotion's intended 2
 
 
 def test_surgmotion_with_command_line_choices(composer):
@@ -56,6 +57,9 @@ def test_surgmotion_with_command_line_choices(composer):
     # Tool and tissue depth layers, in training and at inference.
     assert cfg.loss.layers.value > 0 and cfg.render.layered_correspondence is True
     assert cfg.tracker.layered_lift is True and cfg.tracker.mask_occlusion == "tissue"
+    # tapkit's tool-motion term, from 30 % of the run, with a deeper depth/time affine.
+    assert cfg.loss.tool_motion.value == 1.0 and cfg.loss.tool_motion.start == 0.3
+    assert cfg.deformation.affine_layers == 3
     # Other overrides win over the method too.
     cfg = composer(["+method=surgmotion", *WEIGHT_FREE, "loss.mask.value=3", "rigidity=none"])
     assert cfg.loss.mask.value == 3 and cfg.rigidity.name == "none"
@@ -79,7 +83,9 @@ def test_presets(composer, host):
         100_000, 8, 256)
     assert paper.render.samples_per_ray == 32 and paper.train.interval_growth == 0.0005
     assert deformation(paper).coupling_hidden == 256 and deformation(paper).field_hidden == 512
-    assert deformation(paper).affine_layers == 2  # the intended design; reference: 8
+    # SurgMotion's affine has one layer more than the intended design's 2 (tool and tissue
+    # layers apart; docs/methods.md), the reference's accidental 8 is +experiment=reference.
+    assert deformation(paper).affine_layers == 3
     fast = composer(["+method=surgmotion", *WEIGHT_FREE])  # the default preset
     # steps: null = steps_per_frame x T (the 40-frame demo: 600)
     assert fast.train.steps is None and fast.train.steps_per_frame * 40 < 5000
@@ -97,6 +103,7 @@ def test_reference_experiment_sets_every_reproduction_knob(composer):
     assert cfg.loss.mask.form == "reference"
     assert cfg.rigidity.differentiable is False and cfg.rigidity.form == "reference"
     assert cfg.deformation.affine_layers == 8
+    assert cfg.loss.tool_motion.value == 0.0  # tapkit's term, not the paper's
     assert cfg.loss.drop_max is True
     assert (cfg.loss.mask.start, cfg.loss.mask.end) == (0.2, 0.2)  # a step at 20k of 100k
     assert (cfg.loss.rigidity.start, cfg.loss.rigidity.end) == (0.2, 0.2)
