@@ -138,6 +138,7 @@ def test_ablation_grid_is_six_distinct_runs(composer):
         # "on" keeps the method's weight.
         for weight, on in zip((mask, rigidity, long_term), method):
             assert weight in (0.0, on)
+        assert row.loss.tool_motion.value == 0.0  # the paper's table: its three terms only
     assert combos == {
         (False, False, False), (True, False, False), (True, True, False),
         (True, False, True), (False, True, True), (True, True, True),
