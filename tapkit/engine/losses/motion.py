@@ -33,7 +33,7 @@ class MotionTargets:
     """A :class:`~tapkit.tools.motion.ToolMotion` as tensors (K instances, id 0 = none).
 
     Attributes:
-        owner: long [T, H, W], the instance a pixel of frame t is on (0: none; where two
+        owner: uint8 [T, H, W], the instance a pixel of frame t is on (0: none; where two
             overlap, the one whose mask is smaller: the thinner instrument in front).
         near: long [T, H, W], bit k set where the pixel is within the tolerance of instance
             k's mask (the "still on its instrument" test at frame j).
@@ -87,7 +87,8 @@ def motion_targets(motion, tolerance_px: int = 2, interior_px: int = 0) -> Motio
         raise DataError("tool motion: no instrument instance in the masks",
                         hint="the term needs tool masks with instruments in them")
     num_frames, height, width = motion.masks[ids[0]].shape
-    owner = np.zeros((num_frames, height, width), np.int64)
+    # uint8: ids fit (MAX_INSTANCES), and a long clip's map is 8x smaller than in int64.
+    owner = np.zeros((num_frames, height, width), np.uint8)
     owner_area = np.full((num_frames, height, width), np.inf, np.float32)
     near = np.zeros((num_frames, height, width), np.int64)
     kernel = np.ones((2 * tolerance_px + 1,) * 2, np.uint8) if tolerance_px > 0 else None
@@ -113,7 +114,7 @@ def motion_targets(motion, tolerance_px: int = 2, interior_px: int = 0) -> Motio
         owned = masks if inner is None else np.stack(
             [cv2.erode(m.astype(np.uint8), inner).astype(bool) for m in masks])
         smaller = owned & (area < owner_area)
-        owner = np.where(smaller, k, owner)
+        owner = np.where(smaller, np.uint8(k), owner)
         owner_area = np.where(smaller, area, owner_area)
         for t in np.flatnonzero(here):
             m = masks[t].astype(np.uint8)
@@ -151,7 +152,7 @@ def correspondences(
     py = xy[..., 1].round().long().clamp(0, height - 1)
     fi = frames_i.long()[:, None].expand(b, n)
     fj = frames_j.long()[:, None].expand(b, n)
-    k = targets.owner[fi, py, px]  # [B, N]
+    k = targets.owner[fi, py, px].long()  # [B, N]
     step = targets.from_first[k, fj] @ targets.to_first[k, fi]  # [B, N, 3, 3]
     target = (step[..., :2, :2] @ xy[..., None])[..., 0] + step[..., :2, 2]
     qx, qy = target[..., 0].round().long(), target[..., 1].round().long()
