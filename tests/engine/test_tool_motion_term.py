@@ -295,6 +295,33 @@ def test_given_the_frames_the_targets_follow_the_texture_where_the_flow_falls_sh
     assert errors[False] < 0.5
 
 
+def test_a_clip_without_instruments_records_that_the_term_did_not_run():
+    masks = np.zeros((4, 32, 40), bool)
+    flows = np.zeros((3, 32, 40, 2), np.float32)
+    made = term()
+    record = made.prepare(ArraySupervision(masks, flows, flows))
+    assert record["ran"] is False and record["reason"] == "no instrument instance in the tool masks"
+    assert made.targets is None
+
+
+def test_of_too_many_instances_those_with_the_most_mask_pixels_are_supervised():
+    from tapkit.engine.losses.motion import MAX_INSTANCES
+
+    motion = ToolMotion()
+    count = MAX_INSTANCES + 2
+    for k in range(1, count + 1):  # instance k: a box 1 + (k % 5) px tall in column 2 k
+        one = box_motion([np.eye(3)] * 2, size=(8, 2 * count + 2), box=(2 * k, 3, 1, 1 + k % 5))
+        motion.masks[k], motion.transforms[k] = one.masks[1], one.transforms[1]
+        motion.uncertainty[k], motion.source[k] = one.uncertainty[1], one.source[1]
+    targets = motion_targets(motion, tolerance_px=0)
+    assert targets.num_instances == MAX_INSTANCES
+    pixels = sorted(int(motion.masks[k].sum()) for k in motion.masks)
+    kept = [int((targets.owner == n).sum()) for n in range(1, MAX_INSTANCES + 1)]
+    assert sorted(kept) == pixels[2:]  # the two smallest are left out
+    record = term().set_motion(motion)
+    assert record["instances"] == MAX_INSTANCES and record["instances_left_out"] == 2
+
+
 def test_an_interior_margin_leaves_the_rim_of_the_mask_unsupervised():
     steps = [np.eye(3), similarity(0.0, 1.0, 3.0, 0.0)]
     targets = motion_targets(box_motion(steps), tolerance_px=2, interior_px=2)

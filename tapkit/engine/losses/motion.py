@@ -71,22 +71,23 @@ def motion_targets(motion, tolerance_px: int = 2, interior_px: int = 0) -> Motio
             took in, and its target would drag the tissue beside the instrument.
 
     Raises:
-        DataError: more than :data:`MAX_INSTANCES` instances, or masks of unequal shapes.
+        DataError: no instance, or masks of unequal shapes. Of more than
+            :data:`MAX_INSTANCES` instances, those with the most mask pixels are kept.
     """
     ids = sorted(motion.masks)
     if ids != list(range(1, len(ids) + 1)):
         raise DataError(f"tool motion: instance ids must be 1..K, got {ids}",
                         hint="build it with tapkit.tools.motion.estimate_tool_motion")
-    if len(ids) > MAX_INSTANCES:
-        raise DataError(
-            f"tool motion: {len(ids)} instrument instances, the term supervises at most "
-            f"{MAX_INSTANCES}",
-            hint="raise tracker/loss motion.min_area_fraction so that mask noise is no instance",
-        )
     if not ids:
         raise DataError("tool motion: no instrument instance in the masks",
                         hint="the term needs tool masks with instruments in them")
     num_frames, height, width = motion.masks[ids[0]].shape
+    if len(ids) > MAX_INSTANCES:
+        # A long clip's instruments come and go (each return is a new instance), and noisy
+        # masks add short-lived ones: supervise the MAX_INSTANCES with the most mask pixels
+        # over the clip, renumbered 1..K (the caller records how many were left out).
+        pixels = {k: int(motion.masks[k].sum()) for k in ids}
+        ids = sorted(sorted(ids, key=lambda k: -pixels[k])[:MAX_INSTANCES])
     # uint8: ids fit (MAX_INSTANCES), and a long clip's map is 8x smaller than in int64.
     owner = np.zeros((num_frames, height, width), np.uint8)
     owner_area = np.full((num_frames, height, width), np.inf, np.float32)
@@ -98,28 +99,28 @@ def motion_targets(motion, tolerance_px: int = 2, interior_px: int = 0) -> Motio
     from_first = to_first.copy()
     present = np.zeros((k1, num_frames), bool)
     drift = np.zeros((k1, num_frames), np.float32)
-    for k in ids:
+    for n, k in enumerate(ids, 1):  # n: the id in the tensors, k: the estimate's
         masks = motion.masks[k]
         if masks.shape != (num_frames, height, width):
             raise DataError(f"tool motion: instance {k}'s masks are {masks.shape}, "
                             f"instance 1's {(num_frames, height, width)}")
         here = motion.present(k)
-        present[k] = here
-        from_first[k, here] = motion.transforms[k][here]
-        to_first[k, here] = np.linalg.inv(motion.transforms[k][here])
+        present[n] = here
+        from_first[n, here] = motion.transforms[k][here]
+        to_first[n, here] = np.linalg.inv(motion.transforms[k][here])
         # U_k(t): the steps' outline costs summed from the first frame (inf where absent: 0).
         steps = np.where(here, np.nan_to_num(motion.uncertainty[k], posinf=0.0), 0.0)
-        drift[k] = np.cumsum(steps)
+        drift[n] = np.cumsum(steps)
         area = masks.reshape(num_frames, -1).sum(1).astype(np.float32)[:, None, None]
         owned = masks if inner is None else np.stack(
             [cv2.erode(m.astype(np.uint8), inner).astype(bool) for m in masks])
         smaller = owned & (area < owner_area)
-        owner = np.where(smaller, np.uint8(k), owner)
+        owner = np.where(smaller, np.uint8(n), owner)
         owner_area = np.where(smaller, area, owner_area)
         for t in np.flatnonzero(here):
             m = masks[t].astype(np.uint8)
             grown = cv2.dilate(m, kernel) if kernel is not None else m
-            near[t] |= grown.astype(np.int64) << k
+            near[t] |= grown.astype(np.int64) << n
     return MotionTargets(
         owner=torch.from_numpy(owner), near=torch.from_numpy(near),
         to_first=torch.from_numpy(to_first.astype(np.float32)),

@@ -165,9 +165,12 @@ class ToolMotionTerm(LossTerm):
         from tapkit.engine.losses.motion import motion_targets
         from tapkit.tools.motion import FLOW, OUTLINE
 
+        self._on_device = {}
+        if not motion.masks:  # a clip without instruments: nothing to supervise
+            self.targets = None
+            return {"ran": False, "reason": "no instrument instance in the tool masks"}
         self.targets = motion_targets(motion, int(self.config.mask_tolerance_px),
                                       int(self.config.interior_px))
-        self._on_device = {}
         steps = [u[(s == FLOW) | (s == OUTLINE)] for u, s in
                  zip(motion.uncertainty.values(), motion.source.values(), strict=True)]
         steps = np.concatenate(steps) if steps else np.zeros(0)
@@ -176,6 +179,8 @@ class ToolMotionTerm(LossTerm):
             "steps_from_flow": int(sum((s == FLOW).sum() for s in motion.source.values())),
             "steps_from_outline": int(sum((s == OUTLINE).sum() for s in motion.source.values())),
             "median_step_uncertainty_px": round(float(np.median(steps)), 3) if len(steps) else 0,
+            # More than MAX_INSTANCES: those with the fewest mask pixels go unsupervised.
+            "instances_left_out": len(motion.masks) - self.targets.num_instances,
         }
 
     def prepare(self, supervision, frames=None) -> dict:
