@@ -15,7 +15,9 @@ weights of the run's last step, plus the SurgMotion terms: mask, ARAP, long-term
 number is the most a step costs), backward, and the Adam step. The batch is random (the cost
 does not depend on the data) and the model randomly initialised, at the sizes of each preset
 (``tapkit/conf/preset/*.yaml``: its ``deformation``, ``render``, ``train`` and ``loss``
-nodes over the schema defaults). Median of ``--steps`` timed steps after two warm-up steps, in
+nodes over SurgMotion's ``deformation`` node, ``conf/method/surgmotion.yaml``, and the schema
+defaults). Not timed: the tool-motion term (its targets need a clip's estimate; a gather per
+step, about 1 % of the fast preset's step, docs/results.md). Median of ``--steps`` timed steps after two warm-up steps, in
 ``fp32`` and under ``torch.autocast(dtype=bfloat16)`` (Lightning's ``bf16-mixed``), on the
 CPU and on CUDA when present.
 
@@ -57,6 +59,7 @@ from common import (  # noqa: E402
 )
 
 PRESETS = ROOT / "tapkit" / "conf" / "preset"
+METHOD = ROOT / "tapkit" / "conf" / "method" / "surgmotion.yaml"
 HEIGHT, WIDTH, FRAMES = 256, 320, 40
 #: The reference's measured CPU step at its sizes (REFERENCE.md 8.3), seconds.
 REFERENCE_STEP_S = 24.0
@@ -67,19 +70,23 @@ def preset_configs(name: str):
     defaults with the preset's nodes over them (interpolations such as ``${seed}`` skipped),
     the deformation's widths from the preset's ``size``; the loss nodes are the preset's
     ``loss.<term>`` nodes (for :func:`tapkit.engine.losses.terms.builtin_terms`).
-    ``<preset>:affine8`` is the preset with the reference's accidental 8-layer affine MLP
-    (REFERENCE.md 7.13), i.e. the reference's exact architecture and outputs."""
+    The deformation node is SurgMotion's (its 3-layer affine) under the preset's.
+    ``<preset>:affineN`` gives the affine MLP N layers: ``affine8`` is the reference's
+    accidental 8 (REFERENCE.md 7.13), i.e. the reference's exact architecture and outputs,
+    ``affine2`` the intended design's (OmniMotion's)."""
     import yaml
 
     from tapkit.engine.config import RenderConfig, TrainConfig
     from tapkit.models.config import RealNVPConfig
 
     name, _, variant = name.partition(":")
-    if variant not in ("", "affine8"):
-        raise SystemExit(f"unknown preset variant {variant!r} (known: affine8)")
+    if variant and not (variant.startswith("affine") and variant[6:].isdigit()):
+        raise SystemExit(f"unknown preset variant {variant!r} (known: affineN, e.g. affine8)")
     node = yaml.safe_load((PRESETS / f"{name}.yaml").read_text()) or {}
-    if variant == "affine8":
-        node.setdefault("deformation", {})["affine_layers"] = 8
+    method = yaml.safe_load(METHOD.read_text()) or {}
+    node["deformation"] = {**(method.get("deformation") or {}), **(node.get("deformation") or {})}
+    if variant:
+        node["deformation"]["affine_layers"] = int(variant[6:])
 
     def plain(values):
         return {k: v for k, v in (values or {}).items()
@@ -92,8 +99,10 @@ def preset_configs(name: str):
     deformation = build(RealNVPConfig, node.get("deformation")).sized(node.get("size"))
     loss = {term: plain(values) for term, values in (node.get("loss") or {}).items()
             if isinstance(values, dict)}  # loss.drop_max is not a term
-    return (deformation, build(RenderConfig, node.get("render")),
-            build(TrainConfig, node.get("train")), loss)
+    # steps: null (the fast preset: steps_per_frame x T) resolved for the benched clip, with
+    # all pairs' flow, as a run on a FRAMES-frame clip resolves it (tapkit.engine.fit).
+    train = build(TrainConfig, node.get("train")).resolved(FRAMES, FRAMES - 1)
+    return deformation, build(RenderConfig, node.get("render")), train, loss
 
 
 def random_batch(pairs: int, points: int, match_fraction: float, device: str, seed: int = 0):
