@@ -149,7 +149,8 @@ class ToolMotionTerm(LossTerm):
     estimate's uncertainty. The estimate is made once, in :meth:`prepare`, from the run's
     tool masks and adjacent flows: flow RANSAC where most flow inside the mask agrees, the
     outline alignment of the masks where it does not (blur), so the term holds where flow
-    fails; its drift is corrected against key frames by the instruments' texture. Skipped in a run without tool masks."""
+    fails; its drift is corrected against key frames by the instruments' texture. Skipped in
+    a run without tool masks."""
 
     needs_masks = True
 
