@@ -71,6 +71,16 @@ class TTOConfig(ComponentConfig):
     # (tapkit.engine.inference.track_points). For runs trained with the layer prior
     # (loss.layers); needs a mask provider.
     layered_lift: bool = False
+    # Windowed optimisation (tapkit.trackers.windows): fit a clip longer than this many frames
+    # as overlapping windows of it, one model each, stitched at the overlaps' middles; time
+    # linear and memory flat in the clip's length.
+    window: int | None = None  # frames per window; null: the whole clip in one fit
+    window_overlap: int = 8  # frames consecutive windows share (the hand-offs are there)
+    # train.steps: null, per window: "owned" gives each window train.steps_per_frame x the
+    # frames it owns (seam to seam: the clip's steps shared out, so a windowed clip costs what
+    # the whole-clip fit does); "window" resolves each as a clip of its W frames (15 x W: about
+    # W / (W - overlap) times the steps). An explicit train.steps is per window.
+    window_steps: str = "owned"  # "owned" or "window"
 
 
 @dataclass

@@ -35,6 +35,8 @@ class TTOTracker(Tracker):
 
     #: The ``mask_occlusion`` modes.
     MASK_OCCLUSION = ("off", "tissue", "all")
+    #: The ``window_steps`` rules.
+    WINDOW_STEPS = ("owned", "window")
 
     uses = ("deformation", "rigidity", "loss")
     needs_supervision = True
@@ -45,6 +47,19 @@ class TTOTracker(Tracker):
             raise ConfigError(
                 f"tracker.mask_occlusion={config.mask_occlusion!r} is not a mode",
                 hint=f"choose one of {', '.join(self.MASK_OCCLUSION)}",
+            )
+        if config.window is not None and not (
+                int(config.window) >= 3 and 1 <= int(config.window_overlap) <= int(config.window) - 2):
+            raise ConfigError(
+                f"tracker.window={config.window} with tracker.window_overlap="
+                f"{config.window_overlap}: a window needs at least 3 frames and an overlap of "
+                "1 .. window - 2 frames",
+                hint="e.g. tracker.window=40 tracker.window_overlap=8, or tracker.window=null "
+                "(the whole clip at once)")
+        if config.window_steps not in self.WINDOW_STEPS:
+            raise ConfigError(
+                f"tracker.window_steps={config.window_steps!r} is not a rule",
+                hint=f"choose one of {', '.join(self.WINDOW_STEPS)}",
             )
         if int(config.mask_occlusion_px) < 0:
             raise ConfigError(
@@ -58,56 +73,150 @@ class TTOTracker(Tracker):
         self.trained_steps = 0
 
     def track(self, inputs: TrackInputs, queries: Queries) -> Tracks:
-        """Train on ``inputs.clip`` and track ``queries`` (working-resolution pixels)."""
-        import torch
+        """Train on ``inputs.clip`` and track ``queries`` (working-resolution pixels): as one
+        clip, or, with ``window`` set and a longer clip, window by window, stitched
+        (:mod:`tapkit.trackers.windows`)."""
+        from tapkit.trackers.windows import plan_windows
 
-        from tapkit.engine.checkpoint import clip_content_hash
-        from tapkit.engine.fit import fit
-
-        s, supervision = inputs.settings, inputs.supervision
-        train, render = s.train, s.render
-        components = s.components
-        self._prepare_terms(inputs)
-        result = fit(
-            inputs.components["deformation"], inputs.components["rigidity"],
-            inputs.components["loss"], supervision, inputs.clip.frames,
-            train=train, render=render, run_dir=inputs.run_dir, drop_max=s.drop_max,
-            device=inputs.device, trainer=s.trainer, cache_dir=s.cache_dir,
-            progress=inputs.progress, callbacks=self.callbacks, stage=inputs.stage,
-            # What else the training depends on: a checkpoint made otherwise is refused.
-            identity={
-                **{kind: components.get(kind) for kind in
-                   ("deformation", "rigidity", "flow", "matcher", "mask")},
-                "preprocess": s.preprocess,
-                "clip_content": clip_content_hash(supervision, inputs.clip),
-            },
-        )
-        inputs.runtime.update(result.runtime)
-        self.module, self.trained_steps = result.module, result.steps
-        model = result.module.model.to(inputs.device).eval()
-        with inputs.stage("inference"), torch.no_grad():
-            xy, score = self._infer(model, queries, supervision, render, inputs.device,
-                                    self._query_layers(queries, supervision, render),
-                                    progress=inputs.progress)
-        trained = result.train or train  # steps resolved for the clip (steps: null)
-        check_finite_tracks(xy, score, step=self.trained_steps, steps=int(trained.steps),
-                            precision=str(result.runtime["precision"]["ran"]))
+        supervision, render = inputs.supervision, inputs.settings.render
+        plan = plan_windows(int(supervision.num_frames), self.config.window,
+                            int(self.config.window_overlap))
+        layers = self._query_layers(queries, supervision, render)
+        if len(plan.windows) == 1:
+            model, trained = self._fit_clip(inputs, supervision, inputs.clip.frames,
+                                            inputs.components["deformation"], inputs.run_dir)
+            with inputs.stage("inference"):
+                xy, score = self._infer(model, queries, supervision, render, inputs.device,
+                                        layers, progress=inputs.progress)
+        else:
+            xy, score, trained = self._track_windows(inputs, queries, plan, layers)
+        check_finite_tracks(xy, score, step=self.trained_steps, steps=trained,
+                            precision=str(inputs.runtime["precision"]["ran"]))
         occluded = score > self.config.occlusion_threshold
         occluded |= self._mask_occlusion(xy, queries, supervision)
         return Tracks(xy=xy, occluded=occluded, occlusion_score=score)
 
-    @staticmethod
-    def _prepare_terms(inputs: TrackInputs) -> None:
+    def _fit_clip(self, inputs: TrackInputs, supervision: Any, frames: np.ndarray,
+                  deformation: Any, run_dir: Any, window: tuple[int, int] | None = None,
+                  train: Any = None) -> tuple[Any, int]:
+        """Fit ``deformation`` to ``supervision`` (the clip's, or a window's) and its
+        ``frames`` (with ``train``, else the run's ``train`` node); returns the trained model
+        (on the run's device, eval mode) and the steps the run was to train (``steps: null``
+        resolved for these frames)."""
+        from tapkit.engine.checkpoint import clip_content_hash
+        from tapkit.engine.fit import fit
+
+        s = inputs.settings
+        loss_record = self._prepare_terms(inputs, supervision, frames)
+        identity = {
+            **{kind: s.components.get(kind) for kind in
+               ("deformation", "rigidity", "flow", "matcher", "mask")},
+            "preprocess": s.preprocess,
+            "clip_content": clip_content_hash(supervision, inputs.clip),
+        }
+        if window is not None:  # a window's checkpoint is that window's only
+            identity["window"] = list(window)
+        result = fit(
+            deformation, inputs.components["rigidity"], inputs.components["loss"],
+            supervision, frames, train=train or s.train, render=s.render, run_dir=run_dir,
+            drop_max=s.drop_max, device=inputs.device, trainer=s.trainer,
+            cache_dir=s.cache_dir, progress=inputs.progress, callbacks=self.callbacks,
+            stage=inputs.stage,
+            # What else the training depends on: a checkpoint made otherwise is refused.
+            identity=identity,
+        )
+        inputs.runtime.update(result.runtime)
+        if loss_record:
+            inputs.runtime["loss"] = loss_record
+        self.module, self.trained_steps = result.module, result.steps
+        trained = result.train or train or s.train  # steps resolved (steps: null)
+        return result.module.model.to(inputs.device).eval(), int(trained.steps)
+
+    def _track_windows(self, inputs: TrackInputs, queries: Queries, plan: Any,
+                       layers: tuple[np.ndarray, float] | None,
+                       ) -> tuple[np.ndarray, np.ndarray, int]:
+        """Fit each window of ``plan`` in turn (a fresh deformation model of the window's
+        frames, seeded as the clip's), keep the trained models, then stitch the queries'
+        tracks through them (:func:`~tapkit.trackers.windows.stitch_tracks`).
+
+        Returns:
+            xy float32 [N, T, 2], occlusion score float32 [N, T], and the steps per window.
+        """
+        import copy
+        import time
+        from dataclasses import replace
+
+        from tapkit.pipeline.stages import seed_everything
+        from tapkit.preprocess.window import SupervisionWindow
+        from tapkit.progress import Progress, format_duration
+        from tapkit.trackers.windows import stitch_tracks
+
+        supervision, render, s = inputs.supervision, inputs.settings.render, inputs.settings
+        template = inputs.components["deformation"]
+        views, models, fits = [], [], []
+        started = time.perf_counter()
+        bar = Progress(len(plan.windows), "windows", "window", enabled=inputs.progress)
+        steps = 0
+        with bar:
+            for k, (start, stop) in enumerate(plan.windows):
+                train = None
+                if s.train.steps is None and self.config.window_steps == "owned":
+                    first, last = plan.owned(k)
+                    train = replace(s.train, steps=max(1, round(
+                        float(s.train.steps_per_frame) * (last - first))))
+                view = SupervisionWindow(supervision, start, stop)
+                seed_everything(s.seed)  # every window starts as a clip of its frames would
+                fresh = type(template)(template.config, num_frames=stop - start)
+                model, steps = self._fit_clip(
+                    inputs, view, inputs.clip.frames[start:stop], fresh,
+                    inputs.run_dir / "windows" / f"{start:05d}-{stop:05d}", (start, stop),
+                    train)
+                # Kept on the CPU until the stitching needs it: one window's model on the
+                # device at a time.
+                models.append(copy.deepcopy(model).cpu())
+                views.append(view)
+                fits.append({"frames": [start, stop], "steps": int(self.trained_steps)})
+                bar.update()
+                elapsed = time.perf_counter() - started
+                log.info("window %d/%d (frames %d-%d) fitted; %s elapsed, about %s to go",
+                         k + 1, len(plan.windows), start, stop - 1, format_duration(elapsed),
+                         format_duration(elapsed / (k + 1) * (len(plan.windows) - k - 1)))
+        inputs.runtime["windows"] = {
+            "window": int(self.config.window), "overlap": int(self.config.window_overlap),
+            "steps_rule": ("explicit" if s.train.steps is not None
+                           else f"{self.config.window_steps}: steps_per_frame "
+                           f"{s.train.steps_per_frame:g} x "
+                           + ("the frames each window owns" if self.config.window_steps == "owned"
+                              else "the window's frames")),
+            "count": len(plan.windows), "fits": fits,
+            "seams": [int(seam) for seam in plan.seams[:-1]],
+        }
+        inputs.runtime["supervision"] = {**inputs.runtime.get("supervision", {}),
+                                         "frames": int(supervision.num_frames)}
+
+        def infer(k: int, rows: np.ndarray, t: np.ndarray, xy: np.ndarray):
+            model = models[k].to(inputs.device)
+            part = Queries(t=t.astype(np.int64), xy=xy.astype(np.float32),
+                           group=queries.group[rows])
+            part_layers = None if layers is None else (layers[0][rows], layers[1])
+            out = self._infer(model, part, views[k], render, inputs.device, part_layers)
+            models[k] = model.cpu()
+            return out
+
+        with inputs.stage("inference"):
+            xy, score = stitch_tracks(plan, queries.t, queries.xy, infer,
+                                      float(self.config.occlusion_threshold))
+        return xy, score, steps
+
+    def _prepare_terms(self, inputs: TrackInputs, supervision: Any,
+                       frames: np.ndarray) -> dict[str, Any]:
         """Let every enabled loss term precompute from the supervision (e.g. the tool-motion
-        estimate of ``loss.tool_motion``), once, and record what each did in metrics.json's
+        estimate of ``loss.tool_motion``) before a fit; what each did, for metrics.json's
         ``runtime.loss``."""
         terms = [term for term in inputs.components["loss"] if term.enabled()]
         with inputs.stage("prepare_terms"):
-            done = {term.name: term.prepare(inputs.supervision, inputs.clip.frames)
-                    for term in terms}
-        done = {name: record for name, record in done.items() if record is not None}
-        if done:
-            inputs.runtime["loss"] = done
+            done = {term.name: term.prepare(supervision, frames) for term in terms}
+        return {name: record for name, record in done.items() if record is not None}
 
     def _mask_occlusion(self, xy: np.ndarray, queries: Queries, supervision: Any) -> np.ndarray:
         """bool [N, T]: what ``mask_occlusion`` adds (all False when it is off)."""
@@ -170,4 +279,6 @@ class TTOTracker(Tracker):
         return {"name": self.config.name, "occlusion_threshold": self.config.occlusion_threshold,
                 "mask_occlusion": self.config.mask_occlusion,
                 "mask_occlusion_px": self.config.mask_occlusion_px,
-                "layered_lift": self.config.layered_lift}
+                "layered_lift": self.config.layered_lift, "window": self.config.window,
+                "window_overlap": self.config.window_overlap,
+                "window_steps": self.config.window_steps}

@@ -229,3 +229,50 @@ class TestAtomicCheckpointIO:
         atomic_checkpoint_io().save_checkpoint({"step": 1}, path)
         assert renames == [(str(path.parent), str(path))]
         assert torch.load(path, weights_only=True) == {"step": 1}
+
+
+def test_windowed_fit_trains_each_window_stitches_and_resumes(make_run, tiny_scene, tmp_path):
+    # The 6-frame scene as windows of 4 frames overlapping by 2: (0, 4) and (2, 6).
+    run_dir = tmp_path / "windows"
+    options = {"tracker.window": 4, "tracker.window_overlap": 2, **BIT_EXACT}
+    run = make_run(run_dir, **options)
+    tracker, tracks = _track(run, tiny_scene)
+    n, t = len(tiny_scene.query_points), tiny_scene.num_frames
+    assert tracks.xy.shape == (n, t, 2) and np.isfinite(tracks.xy).all()
+    q = _queries(tiny_scene)
+    assert np.allclose(tracks.xy[np.arange(n), q.t], q.xy, atol=1e-4)
+    record = run.inputs.runtime["windows"]
+    assert [fit["frames"] for fit in record["fits"]] == [[0, 4], [2, 6]]
+    assert all(fit["steps"] == 10 for fit in record["fits"]) and record["seams"] == [3]
+    for name in ("00000-00004", "00002-00006"):
+        assert (run_dir / "windows" / name / "checkpoints" / "last.ckpt").is_file()
+    assert not (run_dir / "checkpoints").exists()
+    # Each window's model is a model of its own frames.
+    assert tracker.module.model.num_frames == 4
+    # Run again: the finished windows are not trained again, and the tracks are the same.
+    again_run = make_run(run_dir, **options)
+    _, again = _track(again_run, tiny_scene)
+    assert np.array_equal(again.xy, tracks.xy)
+    assert np.array_equal(again.occlusion_score, tracks.occlusion_score)
+
+
+def test_a_window_too_small_for_its_overlap_is_a_config_error():
+    from tapkit.trackers.config import TTOConfig
+
+    with pytest.raises(ConfigError, match="window_overlap"):
+        TTOTracker(TTOConfig(window=10, window_overlap=9))
+    TTOTracker(TTOConfig(window=10, window_overlap=8))
+
+
+@pytest.mark.parametrize(("rule", "steps"), [("owned", [6, 6]), ("window", [8, 8])])
+def test_steps_null_per_window_follow_the_window_steps_rule(make_run, tiny_scene, tmp_path,
+                                                           rule, steps):
+    # Windows (0, 4) and (2, 6), seam 3: each owns 3 frames; at 2 steps per frame "owned"
+    # gives 6 steps each (the whole clip's 12 shared out), "window" 4 frames' worth, 8.
+    run = make_run(tmp_path / rule, **{"tracker.window": 4, "tracker.window_overlap": 2,
+                                        "tracker.window_steps": rule, "train.steps": "null",
+                                        "train.steps_per_frame": 2})
+    _track(run, tiny_scene)
+    record = run.inputs.runtime["windows"]
+    assert [fit["steps"] for fit in record["fits"]] == steps
+    assert record["steps_rule"].startswith(rule)
