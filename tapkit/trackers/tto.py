@@ -143,6 +143,7 @@ class TTOTracker(Tracker):
             xy float32 [N, T, 2], occlusion score float32 [N, T], and the steps per window.
         """
         import copy
+        import gc
         import time
         from dataclasses import replace
 
@@ -176,6 +177,13 @@ class TTOTracker(Tracker):
                 models.append(copy.deepcopy(model).cpu())
                 views.append(view)
                 fits.append({"frames": [start, stop], "steps": int(self.trained_steps)})
+                if k + 1 < len(plan.windows):
+                    # The trainer, its sampler and the window's preloaded flows (about 1 GB for
+                    # 40 frames at 320x256) are reference cycles: freed now, not whenever the
+                    # collector next runs, or each window's flows would pile up.
+                    del model, fresh
+                    self.module = None
+                    gc.collect()
                 bar.update()
                 elapsed = time.perf_counter() - started
                 log.info("window %d/%d (frames %d-%d) fitted; %s elapsed, about %s to go",

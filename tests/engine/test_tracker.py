@@ -249,6 +249,13 @@ def test_windowed_fit_trains_each_window_stitches_and_resumes(make_run, tiny_sce
     assert not (run_dir / "checkpoints").exists()
     # Each window's model is a model of its own frames.
     assert tracker.module.model.num_frames == 4
+    # The earlier windows' samplers (and their preloaded flows) are gone, not left to the
+    # collector: only the last window's is alive.
+    import gc
+
+    from tapkit.engine.sampling import PairSampler
+
+    assert sum(isinstance(o, PairSampler) for o in gc.get_objects()) == 1
     # Run again: the finished windows are not trained again, and the tracks are the same.
     again_run = make_run(run_dir, **options)
     _, again = _track(again_run, tiny_scene)
