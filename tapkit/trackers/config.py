@@ -60,6 +60,10 @@ class TTOConfig(ComponentConfig):
 
     name: str = "tto"
     occlusion_threshold: float = 0.99  # occlusion score above this = occluded (reference 0.99)
+    # A point predicted outside the frame (by more than half a pixel) is occluded, score 2, as
+    # TAP-Vid's ground truth marks out-of-view points and flow_chain / mft do; the reference
+    # reports it by depth order alone (false: +experiment=reference).
+    out_of_frame: bool = True  # out of the frame = occluded
     query_batch: int = 256  # query points per inference batch
     # Occlusion from the tool masks, added to the depth-order test (tapkit.engine.occlusion):
     # "off" (the reference), "tissue" (tissue points landing on a tool are hidden by it) or

@@ -92,6 +92,7 @@ class TTOTracker(Tracker):
             xy, score, trained = self._track_windows(inputs, queries, plan, layers)
         check_finite_tracks(xy, score, step=self.trained_steps, steps=trained,
                             precision=str(inputs.runtime["precision"]["ran"]))
+        score = self._out_of_frame(xy, score, supervision)
         occluded = score > self.config.occlusion_threshold
         occluded |= self._mask_occlusion(xy, queries, supervision)
         return Tracks(xy=xy, occluded=occluded, occlusion_score=score)
@@ -207,13 +208,18 @@ class TTOTracker(Tracker):
             part = Queries(t=t.astype(np.int64), xy=xy.astype(np.float32),
                            group=queries.group[rows])
             part_layers = None if layers is None else (layers[0][rows], layers[1])
-            out = self._infer(model, part, views[k], render, inputs.device, part_layers)
+            xy_w, score_w = self._infer(model, part, views[k], render, inputs.device,
+                                        part_layers)
             models[k] = model.cpu()
-            return out
+            # Out of the frame counts as hidden for the hand-offs too: a point is never handed
+            # on from outside the image.
+            return xy_w, self._out_of_frame(xy_w, score_w, views[k])
 
         with inputs.stage("inference"):
-            xy, score = stitch_tracks(plan, queries.t, queries.xy, infer,
-                                      float(self.config.occlusion_threshold))
+            xy, score = stitch_tracks(
+                plan, queries.t, queries.xy, infer, float(self.config.occlusion_threshold),
+                frame_size=((int(supervision.width), int(supervision.height))
+                            if self.config.out_of_frame else None))
         return xy, score, steps
 
     def _prepare_terms(self, inputs: TrackInputs, supervision: Any,
@@ -225,6 +231,16 @@ class TTOTracker(Tracker):
         with inputs.stage("prepare_terms"):
             done = {term.name: term.prepare(supervision, frames) for term in terms}
         return {name: record for name, record in done.items() if record is not None}
+
+    def _out_of_frame(self, xy: np.ndarray, score: np.ndarray, supervision: Any) -> np.ndarray:
+        """``score`` float [N, T] with 2 (occluded) where ``xy`` [N, T, 2] lies more than half
+        a pixel outside the frame, when ``out_of_frame`` is on (flow_chain's rule)."""
+        if not self.config.out_of_frame:
+            return score
+        width, height = int(supervision.width), int(supervision.height)
+        outside = (xy[..., 0] < -0.5) | (xy[..., 0] > width - 0.5)
+        outside |= (xy[..., 1] < -0.5) | (xy[..., 1] > height - 0.5)
+        return np.where(outside, np.maximum(score, 2.0), score).astype(score.dtype)
 
     def _mask_occlusion(self, xy: np.ndarray, queries: Queries, supervision: Any) -> np.ndarray:
         """bool [N, T]: what ``mask_occlusion`` adds (all False when it is off)."""
@@ -285,6 +301,7 @@ class TTOTracker(Tracker):
 
     def describe(self) -> dict[str, Any]:
         return {"name": self.config.name, "occlusion_threshold": self.config.occlusion_threshold,
+                "out_of_frame": self.config.out_of_frame,
                 "mask_occlusion": self.config.mask_occlusion,
                 "mask_occlusion_px": self.config.mask_occlusion_px,
                 "layered_lift": self.config.layered_lift, "window": self.config.window,

@@ -88,7 +88,7 @@ def plan_windows(num_frames: int, window: int | None, overlap: int) -> WindowPla
 
 
 def _hand_off(xy: np.ndarray, score: np.ndarray, frames: np.ndarray, seam: int,
-              threshold: float) -> tuple[np.ndarray, np.ndarray]:
+              threshold: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """For each point, the overlap frame to hand it on at and its position there.
 
     Args:
@@ -99,8 +99,8 @@ def _hand_off(xy: np.ndarray, score: np.ndarray, frames: np.ndarray, seam: int,
         threshold: occluded above it.
 
     Returns:
-        (frame int [n], xy float [n, 2]): the visible frame nearest the seam, or the seam's
-        frame where the point is occluded throughout.
+        (frame int [n], xy float [n, 2], hidden bool [n]): the visible frame nearest the seam,
+        or the seam's frame where the point is occluded throughout (``hidden``).
     """
     distance = np.broadcast_to(np.abs(frames - seam).astype(np.float64), score.shape)
     distance = np.where(score > threshold, np.inf, distance)
@@ -108,11 +108,27 @@ def _hand_off(xy: np.ndarray, score: np.ndarray, frames: np.ndarray, seam: int,
     hidden = ~np.isfinite(distance[np.arange(len(column)), column])
     column = np.where(hidden, int(np.argmin(np.abs(frames - seam))), column)
     rows = np.arange(len(column))
-    return frames[column], xy[rows, column]
+    return frames[column], xy[rows, column], hidden
+
+
+#: Points handed from one window to the next: (rows int [n], clip frame int [n], xy float
+#: [n, 2], lost bool [n]).
+_Carry = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
+
+
+def _no_carry() -> _Carry:
+    return (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2), np.float32),
+            np.zeros(0, bool))
+
+
+def _join(*parts: _Carry) -> _Carry:
+    parts = tuple(p for p in parts if len(p[0])) or (_no_carry(),)
+    return tuple(np.concatenate([p[i] for p in parts]) for i in range(4))  # type: ignore
 
 
 def stitch_tracks(plan: WindowPlan, query_t: np.ndarray, query_xy: np.ndarray,
-                  infer: WindowInfer, threshold: float) -> tuple[np.ndarray, np.ndarray]:
+                  infer: WindowInfer, threshold: float,
+                  frame_size: tuple[int, int] | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Track queries through every window of ``plan`` and stitch the tracks.
 
     Args:
@@ -121,6 +137,10 @@ def stitch_tracks(plan: WindowPlan, query_t: np.ndarray, query_xy: np.ndarray,
         query_xy: float [N, 2], their pixels.
         infer: tracks points through one window (:data:`WindowInfer`).
         threshold: occlusion scores above it are occluded (chooses the hand-off frames).
+        frame_size: (W, H). A point hidden throughout an overlap whose position at the seam
+            is outside the frame (more than half a pixel) has left the view: no later window
+            can lift it, so it is kept there, occluded (score 2), to that end of the clip.
+            None: every point is handed on.
 
     Returns:
         xy float32 [N, T, 2] and occlusion score float32 [N, T] over the clip's frames.
@@ -133,59 +153,70 @@ def stitch_tracks(plan: WindowPlan, query_t: np.ndarray, query_xy: np.ndarray,
     if n == 0:
         return xy_out, score_out
     home = plan.home(query_t)
-    # Each window's tracks of the points homed in it, kept for the backward hand-off.
-    homed: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+    lost_score = max(2.0, float(threshold) + 1.0)
 
-    def run(k: int, rows: np.ndarray, t: np.ndarray, xy: np.ndarray):
+    def outside(xy: np.ndarray) -> np.ndarray:
+        if frame_size is None:
+            return np.zeros(len(xy), bool)
+        width, height = frame_size
+        return ((xy[:, 0] < -0.5) | (xy[:, 0] > width - 0.5)
+                | (xy[:, 1] < -0.5) | (xy[:, 1] > height - 0.5))
+
+    def run(k: int, carry: _Carry) -> tuple[np.ndarray, np.ndarray]:
+        """Track the live points of ``carry`` through window k, keep the lost ones where they
+        left; write window k's owned frames. Returns window k's tracks of the live points."""
+        rows, t, xy, lost = carry
         start, stop = plan.windows[k]
-        xy_w, score_w = infer(k, rows, t - start, xy)
         first, last = plan.owned(k)
-        xy_out[rows, first:last] = xy_w[:, first - start:last - start]
-        score_out[rows, first:last] = score_w[:, first - start:last - start]
+        xy_out[rows[lost], first:last] = xy[lost][:, None, :]
+        score_out[rows[lost], first:last] = lost_score
+        live = ~lost
+        if not live.any():
+            return np.zeros((0, stop - start, 2), np.float32), np.zeros((0, stop - start))
+        xy_w, score_w = infer(k, rows[live], t[live] - start, xy[live])
+        xy_out[rows[live], first:last] = xy_w[:, first - start:last - start]
+        score_out[rows[live], first:last] = score_w[:, first - start:last - start]
         return xy_w, score_w
 
-    def onward(k: int, xy_w: np.ndarray, score_w: np.ndarray, into: int):
-        """Hand-offs from window ``k``'s tracks into the neighbour ``into`` (k +- 1)."""
+    def onward(k: int, into: int, carry: _Carry, xy_w: np.ndarray,
+               score_w: np.ndarray) -> _Carry:
+        """What window ``into`` (k +- 1) is handed of ``carry`` after window k tracked its
+        live points (``xy_w``, ``score_w``); the lost stay lost."""
+        rows, t, xy, lost = carry
         left = min(k, into)
         first, stop = plan.overlap(left)
         start = plan.windows[k][0]
-        frames = np.arange(first, stop)
-        return _hand_off(xy_w[:, first - start:stop - start],
-                         score_w[:, first - start:stop - start], frames,
-                         plan.seams[left], threshold)
+        frame, at, hidden = _hand_off(
+            xy_w[:, first - start:stop - start], score_w[:, first - start:stop - start],
+            np.arange(first, stop), plan.seams[left], threshold)
+        handed = (rows[~lost], frame, at.astype(np.float32), hidden & outside(at))
+        return _join(handed, (rows[lost], t[lost], xy[lost], lost[lost]))
 
-    # Forward: window k tracks its own queries and those handed on from window k - 1.
-    carried = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2), np.float32))
+    # Forward: window k tracks its own queries and what window k - 1 handed on.
+    homed: dict[int, tuple[_Carry, np.ndarray, np.ndarray]] = {}
+    carried = _no_carry()
     for k in range(count):
         own = np.flatnonzero(home == k)
-        rows = np.concatenate([own, carried[0]])
-        t = np.concatenate([query_t[own], carried[1]])
-        xy = np.concatenate([query_xy[own], carried[2]])
-        if len(rows) == 0:
+        mine = (own, query_t[own], query_xy[own], np.zeros(len(own), bool))
+        batch = _join(mine, carried)
+        if len(batch[0]) == 0:
             continue
-        xy_w, score_w = run(k, rows, t, xy)
-        homed[k] = (own, xy_w[:len(own)], score_w[:len(own)])
+        xy_w, score_w = run(k, batch)
+        # The queries come first among the live points: kept for the backward hand-off.
+        homed[k] = (mine, xy_w[:len(own)], score_w[:len(own)])
         if k + 1 < count:
-            frame, at = onward(k, xy_w, score_w, k + 1)
-            carried = (rows, frame, at)
+            carried = onward(k, k + 1, batch, xy_w, score_w)
     # Backward: window k - 1 tracks what window k holds of the points homed after k - 1.
-    carried = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2), np.float32))
+    carried = _no_carry()
     for k in range(count - 1, 0, -1):
-        own, xy_own, score_own = homed.get(
-            k, (np.zeros(0, np.int64), np.zeros((0, 0, 2), np.float32), np.zeros((0, 0))))
-        parts = []
-        if len(own):
-            frame, at = onward(k, xy_own, score_own, k - 1)
-            parts.append((own, frame, at))
-        if len(carried[0]):
-            parts.append(carried)
-        if not parts:
-            carried = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2), np.float32))
+        handed = _no_carry()
+        if k in homed and len(homed[k][0][0]):
+            mine, xy_own, score_own = homed[k]
+            handed = onward(k, k - 1, mine, xy_own, score_own)
+        batch = _join(handed, carried)
+        if len(batch[0]) == 0:
+            carried = _no_carry()
             continue
-        rows = np.concatenate([p[0] for p in parts])
-        t = np.concatenate([p[1] for p in parts])
-        xy = np.concatenate([p[2] for p in parts]).astype(np.float32)
-        xy_w, score_w = run(k - 1, rows, t, xy)
-        frame, at = onward(k - 1, xy_w, score_w, k - 2) if k - 2 >= 0 else (t, xy)
-        carried = (rows, frame, at)
+        xy_w, score_w = run(k - 1, batch)
+        carried = onward(k - 1, k - 2, batch, xy_w, score_w) if k >= 2 else _no_carry()
     return xy_out, score_out

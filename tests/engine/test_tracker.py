@@ -283,3 +283,17 @@ def test_steps_null_per_window_follow_the_window_steps_rule(make_run, tiny_scene
     record = run.inputs.runtime["windows"]
     assert [fit["steps"] for fit in record["fits"]] == steps
     assert record["steps_rule"].startswith(rule)
+
+
+def test_a_point_predicted_outside_the_frame_is_occluded():
+    from tapkit.trackers.config import TTOConfig
+
+    supervision = type("S", (), {"width": 10, "height": 8})()
+    xy = np.array([[[0.0, 0.0], [-0.6, 3.0], [9.4, 7.4], [9.6, 2.0], [4.0, 7.6]]], np.float32)
+    score = np.full((1, 5), 0.1, np.float32)
+    out = TTOTracker(TTOConfig())._out_of_frame(xy, score, supervision)
+    assert out.tolist() == [[pytest.approx(0.1), 2.0, pytest.approx(0.1), 2.0, 2.0]]
+    assert out.dtype == np.float32
+    # The reference's behaviour: depth order alone.
+    off = TTOTracker(TTOConfig(out_of_frame=False))._out_of_frame(xy, score, supervision)
+    assert np.array_equal(off, score)

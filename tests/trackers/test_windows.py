@@ -46,10 +46,11 @@ class TestPlan:
             plan_windows(100, 40, overlap)
 
 
-def _linear_infer(velocity, bias=None, hidden=None):
+def _linear_infer(velocity, bias=None, hidden=None, width=None):
     """An ``infer`` whose window k moves every point by ``velocity`` px per frame, plus
     ``bias[k]`` px in every frame but the query's (a window's error), with occlusion scores 1
-    on the clip frames in ``hidden`` and 0 elsewhere; records its calls."""
+    on the clip frames in ``hidden`` and 0 elsewhere (and where x leaves ``width``); records
+    its calls."""
     calls = []
 
     def infer(k, rows, t, xy):
@@ -63,6 +64,8 @@ def _linear_infer(velocity, bias=None, hidden=None):
         for frame in hidden or ():
             if start <= frame < stop:
                 score[:, frame - start] = 1.0
+        if width is not None:
+            score = np.where((out[..., 0] < -0.5) | (out[..., 0] > width - 0.5), 2.0, score)
         calls.append((k, rows.copy(), t + start))
         return out.astype(np.float32), score
 
@@ -113,6 +116,26 @@ class TestStitch:
         plan, infer, calls = _linear_infer((1.0, 0.0), hidden=[24, 25, 26, 28, 29])
         stitch_tracks(plan, np.array([0]), np.array([[0.0, 0.0]], np.float32), infer, 0.5)
         assert [int(t[0]) for k, rows, t in calls if k == 1] == [27]
+
+    def test_a_point_that_leaves_the_frame_stays_out_of_view(self):
+        # Point 0 moves right at 3 px a frame from x = 10 and leaves the 100-px frame at frame
+        # 30, inside window 1 (24, 54): hidden throughout the next overlap (48-53), it is
+        # kept where it was at that seam, occluded, and never handed to a later window.
+        # Point 1, queried at the last frame, leaves the frame going backward.
+        plan, infer, calls = _linear_infer((3.0, 0.0), width=100)
+        t = np.array([0, 99])
+        xy = np.array([[10.0, 5.0], [99.0, 5.0]], np.float32)
+        out, score = stitch_tracks(plan, t, xy, infer, 0.5, frame_size=(100, 50))
+        assert not any(0 in rows for k, rows, _ in calls if k >= 2)
+        seam = plan.seams[1]
+        assert np.allclose(out[0, seam:], out[0, seam])
+        assert np.all(score[0, seam:] == 2.0)
+        assert np.all(score[0, :30] == 0) and np.all(score[0, 30:] > 0.5)
+        assert np.all(score[1, 99 - 11:] == 0) and np.all(score[1, :66] > 0.5)
+        # Without a frame size every point is handed on, whatever its position.
+        plan, infer, calls = _linear_infer((3.0, 0.0), width=100)
+        stitch_tracks(plan, t, xy, infer, 0.5)
+        assert any(0 in rows for k, rows, _ in calls if k >= 2)
 
     def test_no_queries(self):
         plan, infer, calls = _linear_infer((1.0, 0.0))
