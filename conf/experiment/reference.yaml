@@ -54,6 +54,8 @@ loss:
     value: 0.0
 tracker:
   mask_occlusion: "off"       # occlusion from depth order only
+  out_of_frame: false         # a point predicted outside the frame may be visible
+  window: null                # the whole clip in one fit
   layered_lift: false         # queries lifted from the whole ray
 rigidity:
   differentiable: false       # computed on detached values: no gradient (7.1)
