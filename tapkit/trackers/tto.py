@@ -148,6 +148,7 @@ class TTOTracker(Tracker):
         import time
         from dataclasses import replace
 
+        from tapkit.engine.fit import supervision_record
         from tapkit.pipeline.stages import seed_everything
         from tapkit.preprocess.window import SupervisionWindow
         from tapkit.progress import Progress, format_duration
@@ -200,8 +201,8 @@ class TTOTracker(Tracker):
             "count": len(plan.windows), "fits": fits,
             "seams": [int(seam) for seam in plan.seams[:-1]],
         }
-        inputs.runtime["supervision"] = {**inputs.runtime.get("supervision", {}),
-                                         "frames": int(supervision.num_frames)}
+        # What the clip was given (each window trained on its part of it).
+        inputs.runtime["supervision"] = supervision_record(supervision)
 
         def infer(k: int, rows: np.ndarray, t: np.ndarray, xy: np.ndarray):
             model = models[k].to(inputs.device)

@@ -244,6 +244,7 @@ def test_windowed_fit_trains_each_window_stitches_and_resumes(make_run, tiny_sce
     record = run.inputs.runtime["windows"]
     assert [fit["frames"] for fit in record["fits"]] == [[0, 4], [2, 6]]
     assert all(fit["steps"] == 10 for fit in record["fits"]) and record["seams"] == [3]
+    assert run.inputs.runtime["supervision"]["frames"] == t
     for name in ("00000-00004", "00002-00006"):
         assert (run_dir / "windows" / name / "checkpoints" / "last.ckpt").is_file()
     assert not (run_dir / "checkpoints").exists()
