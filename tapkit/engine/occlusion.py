@@ -23,6 +23,18 @@ from __future__ import annotations
 
 import numpy as np
 
+#: The occlusion score given to a point outside the frame (above every tracker's threshold).
+OUT_OF_FRAME_SCORE = 2.0
+
+
+def outside_frame(xy: np.ndarray, width: int, height: int) -> np.ndarray:
+    """bool [...]: where (x, y) ``xy`` [..., 2] lies more than half a pixel outside a
+    ``width`` x ``height`` frame (pixel centres are integers). The trackers' out-of-view rule:
+    such a point is occluded (score :data:`OUT_OF_FRAME_SCORE`), as TAP-Vid's ground truth
+    marks out-of-view points."""
+    x, y = xy[..., 0], xy[..., 1]
+    return (x < -0.5) | (x > width - 0.5) | (y < -0.5) | (y > height - 0.5)
+
 
 def _nearest_pixel(xy: np.ndarray, width: int, height: int) -> tuple[np.ndarray, ...]:
     """(column, row, inside) of the nearest pixel to each (x, y); pixel centres are integers."""

@@ -18,6 +18,7 @@ import torch
 
 from tapkit.components.flow import FlowSupervisor
 from tapkit.components.tracker import Tracker, TrackInputs
+from tapkit.engine.occlusion import OUT_OF_FRAME_SCORE, outside_frame
 from tapkit.trackers.config import FlowChainConfig
 from tapkit.types import Queries, Tracks
 
@@ -103,9 +104,8 @@ def chain(
             np.linalg.norm(f, axis=1) + np.linalg.norm(b, axis=1)
         )
         score = error / allowed
-        outside = (moved[:, 0] < -0.5) | (moved[:, 0] > width - 0.5)
-        outside |= (moved[:, 1] < -0.5) | (moved[:, 1] > height - 0.5)
-        score = np.where(outside, np.maximum(score, 2.0), score)
+        score = np.where(outside_frame(moved, width, height),
+                         np.maximum(score, OUT_OF_FRAME_SCORE), score)
         xy = moved
         positions.append(xy)
         scores.append(score.astype(np.float32))

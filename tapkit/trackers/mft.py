@@ -56,6 +56,7 @@ import cv2
 import numpy as np
 
 from tapkit.components.tracker import Tracker, TrackInputs
+from tapkit.engine.occlusion import OUT_OF_FRAME_SCORE, outside_frame
 from tapkit.errors import ConfigError
 from tapkit.trackers.config import MFTConfig
 from tapkit.trackers.flow_chain import sample_flow
@@ -145,13 +146,12 @@ def _step(
         np.hypot(*f.T) + np.hypot(*b.T)
     )
     score = error / allowed
-    outside = (moved[:, 0] < -0.5) | (moved[:, 0] > width - 0.5)
-    outside |= (moved[:, 1] < -0.5) | (moved[:, 1] > height - 0.5)
+    outside = outside_frame(moved, width, height)
     if gray is not None and config.appearance_threshold is not None:
         # Scored like the cycle check: 1 at the threshold, so above 1 is occluded.
         similarity = patch_similarity(gray[0], xy, gray[1], moved, config)
         score = np.maximum(score, (1.0 - similarity) / (1.0 - config.appearance_threshold))
-    score = np.where(outside, np.maximum(score, 2.0), score)
+    score = np.where(outside, np.maximum(score, OUT_OF_FRAME_SCORE), score)
     return moved, error**2 + config.step_variance, score
 
 

@@ -28,6 +28,7 @@ import cv2
 import numpy as np
 
 from tapkit.components.tracker import Tracker, TrackInputs
+from tapkit.engine.occlusion import outside_frame
 from tapkit.errors import ConfigError
 from tapkit.tools import appearance
 from tapkit.tools.motion import ToolMotion, estimate_tool_motion
@@ -158,7 +159,7 @@ class ToolChainTracker(Tracker):
                 else:
                     carried, present = motion.carry(int(k), int(t), queries.xy[sub])
                 xy[sub] = carried
-                hidden = ~present[None, :] | self._outside(carried, width, height)
+                hidden = ~present[None, :] | outside_frame(carried, width, height)
                 if self.config.tool_occlusion_px >= 0:
                     off = ~self._on_mask(motion.masks[int(k)], carried,
                                          self.config.tool_occlusion_px)
@@ -242,20 +243,13 @@ class ToolChainTracker(Tracker):
         return chain.track_with_flows(queries, fwd, bwd, (width, height))
 
     @staticmethod
-    def _outside(xy: np.ndarray, width: int, height: int) -> np.ndarray:
-        return (
-            (xy[..., 0] < -0.5) | (xy[..., 0] > width - 0.5)
-            | (xy[..., 1] < -0.5) | (xy[..., 1] > height - 0.5)
-        )
-
-    @staticmethod
     def _on_mask(masks: np.ndarray, xy: np.ndarray, grow_px: int) -> np.ndarray:
         """bool [N, T]: the point lies on the mask of its frame grown by ``grow_px`` (shrunk
         when negative); points outside the frame are not on it."""
         num_frames, height, width = masks.shape
         out = np.zeros(xy.shape[:2], bool)
         kernel = np.ones((2 * abs(grow_px) + 1,) * 2, np.uint8)
-        inside = ~ToolChainTracker._outside(xy, width, height)
+        inside = ~outside_frame(xy, width, height)
         px = np.clip(np.rint(xy).astype(np.int64), 0, [width - 1, height - 1])
         for t in range(num_frames):
             m = masks[t].astype(np.uint8)

@@ -236,12 +236,12 @@ class TTOTracker(Tracker):
     def _out_of_frame(self, xy: np.ndarray, score: np.ndarray, supervision: Any) -> np.ndarray:
         """``score`` float [N, T] with 2 (occluded) where ``xy`` [N, T, 2] lies more than half
         a pixel outside the frame, when ``out_of_frame`` is on (flow_chain's rule)."""
+        from tapkit.engine.occlusion import OUT_OF_FRAME_SCORE, outside_frame
+
         if not self.config.out_of_frame:
             return score
-        width, height = int(supervision.width), int(supervision.height)
-        outside = (xy[..., 0] < -0.5) | (xy[..., 0] > width - 0.5)
-        outside |= (xy[..., 1] < -0.5) | (xy[..., 1] > height - 0.5)
-        return np.where(outside, np.maximum(score, 2.0), score).astype(score.dtype)
+        outside = outside_frame(xy, int(supervision.width), int(supervision.height))
+        return np.where(outside, np.maximum(score, OUT_OF_FRAME_SCORE), score).astype(score.dtype)
 
     def _mask_occlusion(self, xy: np.ndarray, queries: Queries, supervision: Any) -> np.ndarray:
         """bool [N, T]: what ``mask_occlusion`` adds (all False when it is off)."""

@@ -24,6 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tapkit.engine.occlusion import OUT_OF_FRAME_SCORE, outside_frame
+
 #: ``infer(k, rows, t, xy) -> (xy [n, W_k, 2], score [n, W_k])``: track the points ``rows``
 #: (indices of the queries, int [n]) queried at window-``k`` frames ``t`` (int [n]) and pixels
 #: ``xy`` (float [n, 2]) through window ``k``'s frames. Scores: occlusion scores, occluded
@@ -153,14 +155,12 @@ def stitch_tracks(plan: WindowPlan, query_t: np.ndarray, query_xy: np.ndarray,
     if n == 0:
         return xy_out, score_out
     home = plan.home(query_t)
-    lost_score = max(2.0, float(threshold) + 1.0)
+    lost_score = max(OUT_OF_FRAME_SCORE, float(threshold) + 1.0)
 
     def outside(xy: np.ndarray) -> np.ndarray:
         if frame_size is None:
             return np.zeros(len(xy), bool)
-        width, height = frame_size
-        return ((xy[:, 0] < -0.5) | (xy[:, 0] > width - 0.5)
-                | (xy[:, 1] < -0.5) | (xy[:, 1] > height - 0.5))
+        return outside_frame(xy, *frame_size)
 
     def run(k: int, carry: _Carry) -> tuple[np.ndarray, np.ndarray]:
         """Track the live points of ``carry`` through window k, keep the lost ones where they
