@@ -73,7 +73,7 @@ def supervision_record(supervision: Any) -> dict[str, Any]:
         "match_pairs": len(supervision.match_pairs()) if hasattr(supervision, "match_pairs")
         else 0,
     }
-    for key in ("schedule", "max_interval"):
+    for key in ("schedule", "max_interval", "anchor_intervals"):
         if key in manifest:
             record[key] = manifest[key]
     for key in ("computed", "timings"):

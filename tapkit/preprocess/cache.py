@@ -148,6 +148,10 @@ def _config_fields(config: PreprocessConfig, match: bool) -> dict[str, Any]:
         raise ValueError("resolve the preprocess config for the clip before hashing it "
                          "(tapkit.preprocess.config.resolve_for_clip)")
     values = dataclasses.asdict(config)
+    if isinstance(values.get("anchor_intervals"), str):
+        # "auto" only adds anchors where schedule=auto chose the window: for an explicit
+        # schedule it is none, so the key is the one it had before anchors existed.
+        values["anchor_intervals"] = None
     return {
         k: v
         for k, v in values.items()

@@ -14,6 +14,7 @@ key of the explicit config it stands for, and an explicit schedule hashes exactl
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 #: Fields that only affect the matching stage. They are hashed into the matches' own cache key,
 #: so changing them (or the matcher) recomputes matches but never the flows.
@@ -33,7 +34,7 @@ NON_KEY_FIELDS: tuple[str, ...] = ("batch_pairs", "all_pairs_max_frames", "match
 
 #: Fields hashed only when set (not None): a config that leaves them unset keeps the key it
 #: had before they existed.
-KEY_WHEN_SET: tuple[str, ...] = ("match_max_interval",)
+KEY_WHEN_SET: tuple[str, ...] = ("match_max_interval", "anchor_intervals")
 
 #: The values of ``schedule``.
 SCHEDULES = ("auto", "all", "window")
@@ -52,7 +53,13 @@ class PreprocessConfig:
     window_intervals: list[int] = field(
         default_factory=lambda: [1, 2, 3, 4, 6, 8, 12, 16, 24, 32]
     )  # schedule="window": |i - j| that get direct flow (both directions); must include 1
-    max_interval: int | None = None  # largest |i - j| with any flow (null = T - 1, every pair)
+    max_interval: int | None = None  # largest |i - j| with dense flow (null = T - 1, every
+    #                                  pair); beyond it only the anchor intervals get flow
+    anchor_intervals: Any = "auto"  # |i - j| beyond max_interval with direct flow only
+    #     (never chained) and matches, so frames far apart stay tied (a region that leaves
+    #     the view for longer than the window and comes back). "auto" (a str, or a list of
+    #     ints, or null): with schedule=auto past all_pairs_max_frames, 1.5x and 2x the
+    #     window, doubling (48, 64, 96, 128, 192, ...) below T; null: none (the old schedule)
     batch_pairs: int = 8  # ordered pairs per flow-supervisor call: batch_pairs // 2 frame pairs,
     #                       each in both directions (at least one pair)
 
@@ -103,6 +110,15 @@ class PreprocessConfig:
                 "preprocess.window_intervals must include 1: the cycle-consistent adjacent flows "
                 "are what chaining composes"
             )
+        anchors = self.anchor_intervals
+        if isinstance(anchors, str):
+            if anchors != "auto":
+                raise ValueError(
+                    f"preprocess.anchor_intervals must be 'auto', a list of intervals or null, "
+                    f"got {anchors!r}"
+                )
+        elif anchors is not None and any(int(d) < 2 for d in anchors):
+            raise ValueError("preprocess.anchor_intervals must be intervals of 2 or more")
         if any(int(d) < 1 for d in self.window_intervals):
             raise ValueError("preprocess.window_intervals must be positive")
         if self.max_interval is not None and self.max_interval < 1:
@@ -121,6 +137,51 @@ class PreprocessConfig:
             raise ValueError("preprocess.match_max_interval must be >= 1 (or null)")
 
 
+def auto_anchor_intervals(window: int, num_frames: int) -> list[int]:
+    """The ``anchor_intervals="auto"`` rule: 1.5 x and 2 x the window's longest interval,
+    doubling, below the clip's length.
+
+    >>> auto_anchor_intervals(32, 200)
+    [48, 64, 96, 128, 192]
+    >>> auto_anchor_intervals(32, 40)
+    []
+    """
+    found: set[int] = set()
+    base = int(window)
+    while base < num_frames - 1:
+        found |= {d for d in (int(round(base * 1.5)), base * 2) if window < d <= num_frames - 1}
+        base *= 2
+    return sorted(found)
+
+
+def resolve_anchor_intervals(
+    anchors: str | list[int] | None, max_interval: int | None, num_frames: int, long_clip: bool
+) -> list[int] | None:
+    """Explicit anchor intervals for a clip: only those beyond the dense window and within the
+    clip, sorted; None when there are none.
+
+    ``"auto"`` applies only where ``schedule=auto`` chose the window (``long_clip``); elsewhere
+    it is left as it is and means none (:func:`explicit_anchors`): an explicit schedule keeps
+    the pairs it names (MFT's own window, the reference's all pairs) and its cache key.
+    """
+    if anchors is None:
+        return None
+    if isinstance(anchors, str):
+        if not (long_clip and max_interval is not None):
+            return anchors
+        anchors = auto_anchor_intervals(int(max_interval), num_frames)
+    dense = num_frames - 1 if max_interval is None else min(int(max_interval), num_frames - 1)
+    kept = sorted({int(d) for d in anchors if dense < int(d) <= num_frames - 1})
+    return kept or None
+
+
+def explicit_anchors(config: PreprocessConfig) -> list[int]:
+    """The anchor intervals of a config resolved for its clip (``"auto"`` left by
+    :func:`resolve_for_clip` on a short clip or an explicit schedule means none)."""
+    anchors = config.anchor_intervals
+    return [] if anchors is None or isinstance(anchors, str) else [int(d) for d in anchors]
+
+
 def resolve_for_clip(config: PreprocessConfig, num_frames: int) -> PreprocessConfig:
     """``config`` with its length rules made explicit for a clip of ``num_frames`` frames.
 
@@ -131,6 +192,8 @@ def resolve_for_clip(config: PreprocessConfig, num_frames: int) -> PreprocessCon
       O(T x window), not O(T^2).
     - ``match_budget_per_frame`` set: ``match_budget = max(1, round(match_budget_per_frame
       x T))``, and the rule itself is cleared.
+    - ``anchor_intervals``: the explicit intervals beyond the dense window and within the
+      clip (:func:`resolve_anchor_intervals`), or None; ``"auto"`` stays where it means none.
 
     An explicit config without these rules comes back unchanged, so its cache key is what it
     was. Resolving twice gives the same config.
@@ -143,10 +206,13 @@ def resolve_for_clip(config: PreprocessConfig, num_frames: int) -> PreprocessCon
         'all'
         >>> resolve_for_clip(PreprocessConfig(match_budget_per_frame=7.5), 40).match_budget
         300
+        >>> c.anchor_intervals, explicit_anchors(resolve_for_clip(PreprocessConfig(), 40))
+        ([48, 64, 96, 128, 192], [])
     """
     changes: dict = {}
+    long_clip = config.schedule == "auto" and num_frames > config.all_pairs_max_frames
     if config.schedule == "auto":
-        if num_frames <= config.all_pairs_max_frames:
+        if not long_clip:
             changes["schedule"] = "all"
         else:
             longest = (int(config.max_interval) if config.max_interval is not None
@@ -154,6 +220,13 @@ def resolve_for_clip(config: PreprocessConfig, num_frames: int) -> PreprocessCon
             changes.update(schedule="window", max_interval=longest)
             if config.match_max_interval is None:
                 changes["match_max_interval"] = longest
+    if config.anchor_intervals is not None:
+        anchors = resolve_anchor_intervals(
+            config.anchor_intervals, changes.get("max_interval", config.max_interval),
+            num_frames, long_clip,
+        )
+        if anchors != config.anchor_intervals:
+            changes["anchor_intervals"] = anchors
     if config.match_budget_per_frame is not None:
         changes["match_budget"] = max(1, int(round(config.match_budget_per_frame * num_frames)))
         changes["match_budget_per_frame"] = None

@@ -6,8 +6,10 @@ Pairs (``preprocess.matcher_pairs``), for T frames and ``min_match_interval`` = 
   (which also matched adjacent frames). ``(T - m)(T - m + 1)`` matcher calls: 3,422 for T = 60
   and m = 2, each 110-150 ms with SIFT at 640x512 on a CPU core, 4.5 s with LoFTR.
 - ``"budget"``: at most ``match_budget`` ordered pairs, spread evenly over the intervals
-  m .. T - 1 (or m .. ``match_max_interval`` when set; each interval gets an equal share, or all its pairs if it has fewer, the rest
-  going to the others) and, within an interval, evenly over the clip in both directions.
+  m .. T - 1 (or m .. ``match_max_interval`` when set, and then the preprocessing's anchor
+  intervals beyond it; each interval gets an equal share, or all its pairs if it has fewer,
+  the rest going to the others) and, within an interval, evenly over the clip in both
+  directions.
 
 Flow check (``match_flow_check``): where the pair has flow and the flow is valid at the match
 (cycle-consistent, after chaining, or occluded-but-reliable, at the nearest pixel), a match that
@@ -21,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from tapkit.preprocess.config import PreprocessConfig, resolve_for_clip
+from tapkit.preprocess.config import PreprocessConfig, explicit_anchors, resolve_for_clip
 from tapkit.preprocess.warp import sample_points
 from tapkit.types import Matches
 
@@ -44,8 +46,8 @@ def match_schedule(num_frames: int, config: PreprocessConfig) -> list[Pair]:
         3422
         >>> long = match_schedule(200, PreprocessConfig(matcher_pairs="budget",
         ...                                             match_budget_per_frame=7.5))
-        >>> len(long), max(abs(i - j) for i, j in long)   # schedule auto: within the window
-        (1500, 32)
+        >>> len(long), max(abs(i - j) for i, j in long)   # schedule auto: the window, anchors
+        (1500, 192)
         >>> pairs = match_schedule(60, PreprocessConfig(matcher_pairs="budget", match_budget=100))
         >>> len(pairs), min(abs(i - j) for i, j in pairs), max(abs(i - j) for i, j in pairs)
         (100, 2, 59)
@@ -56,6 +58,8 @@ def match_schedule(num_frames: int, config: PreprocessConfig) -> list[Pair]:
     if config.match_max_interval is not None:
         last = min(last, int(config.match_max_interval))
     intervals = list(range(first, last + 1))
+    # The anchors beyond the window have flow, so their matches can be drawn in training.
+    intervals += [d for d in explicit_anchors(config) if last < d <= num_frames - 1]
     by_interval = {d: _interleaved(num_frames, d) for d in intervals}
     if config.matcher_pairs == "all":
         return sorted(p for d in intervals for p in by_interval[d])

@@ -20,6 +20,13 @@ then grow linearly in T (about 20 T and 64 T), where ``"all"`` grows as T^2:
     T = 250 (8 %). Chaining costs a few bilinear warps and one file write per chained pair
     (27.5 ms at 640x512, measured on a loaded 2-core CPU), far less than a RAFT call.
 
+**Anchors** (``anchor_intervals``, "auto" on long clips under ``schedule="auto"``)
+    A few intervals beyond M (48, 64, 96, 128, 192, ... below T for M = 32) get direct flow,
+    never chained, and matches: without them nothing ties frames more than M apart, and a
+    region that leaves the view for longer than M frames comes back unrelated to where it
+    was. They add ``sum_a 2 (T - a)`` calls: 1,444 for T = 250, 4,664 for T = 500, about
+    O(T log T).
+
 Disk (both schedules), per stored ordered pair at H x W: the flow as float32 (8 bytes per
 pixel) plus two validity masks packed to bits (2 bits per pixel): about 2.7 MB at 640x512. The
 direct flows are stored for the direct pairs, and chained flows separately (for the window
@@ -33,7 +40,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from tapkit.preprocess.config import PreprocessConfig, resolve_for_clip
+from tapkit.preprocess.config import PreprocessConfig, explicit_anchors, resolve_for_clip
 
 Pair = tuple[int, int]
 
@@ -44,17 +51,25 @@ class FlowSchedule:
 
     Attributes:
         num_frames: T.
-        max_interval: the largest |i - j| that gets any flow.
+        max_interval: the largest |i - j| of the dense window (every pair up to it has flow
+            with chaining on); only the anchor intervals lie beyond it.
         direct: ordered pairs that get direct flow from the supervisor, sorted. Closed under
             reversal (the cycle check needs both directions).
         chained_only: ordered pairs with |i - j| <= max_interval that get only chained flow
             (empty for ``schedule="all"``, or when chaining is off).
+        anchors: the intervals beyond ``max_interval`` whose pairs are direct, never chained.
     """
 
     num_frames: int
     max_interval: int
     direct: tuple[Pair, ...]
     chained_only: tuple[Pair, ...]
+    anchors: tuple[int, ...] = ()
+
+    @property
+    def longest_interval(self) -> int:
+        """The largest |i - j| that gets any flow."""
+        return max((self.max_interval, *self.anchors))
 
     @property
     def flow_calls(self) -> int:
@@ -96,16 +111,16 @@ def flow_schedule(num_frames: int, config: PreprocessConfig) -> FlowSchedule:
         (984, 3540)
         >>> flow_schedule(60, PreprocessConfig()).flow_calls   # auto: all pairs up to 60 frames
         3540
-        >>> s = flow_schedule(250, PreprocessConfig())         # auto: the window, bounded at 32
+        >>> s = flow_schedule(250, PreprocessConfig(anchor_intervals=None))  # auto: the window
         >>> s.flow_calls, s.stored_pairs, s.max_interval
         (4784, 14944, 32)
+        >>> s = flow_schedule(250, PreprocessConfig())  # ... and anchors at 48, 64, ..., 192
+        >>> s.flow_calls, s.stored_pairs, s.anchors
+        (6228, 16388, (48, 64, 96, 128, 192))
     """
     config = resolve_for_clip(config, num_frames)
     longest = effective_max_interval(num_frames, config)
-    if config.schedule == "all":
-        intervals = set(range(1, longest + 1))
-    else:
-        intervals = {int(d) for d in config.window_intervals if int(d) <= longest}
+    intervals = set(_direct_intervals(num_frames, config))
     direct = tuple(
         sorted(
             (i, j)
@@ -125,7 +140,8 @@ def flow_schedule(num_frames: int, config: PreprocessConfig) -> FlowSchedule:
                 if i != j and abs(i - j) <= longest and (i, j) not in have
             )
         )
-    return FlowSchedule(num_frames, longest, direct, chained_only)
+    anchors = tuple(d for d in explicit_anchors(config) if d > longest)
+    return FlowSchedule(num_frames, longest, direct, chained_only, anchors)
 
 
 def flow_calls(num_frames: int, config: PreprocessConfig) -> int:
@@ -135,9 +151,24 @@ def flow_calls(num_frames: int, config: PreprocessConfig) -> int:
     (4784, 62250)
     """
     config = resolve_for_clip(config, num_frames)
+    return sum(2 * (num_frames - d) for d in _direct_intervals(num_frames, config))
+
+
+def anchor_intervals(num_frames: int, config: PreprocessConfig) -> list[int]:
+    """The intervals beyond the dense window that get direct flow only (resolved for the clip:
+    :func:`~tapkit.preprocess.config.resolve_for_clip`).
+
+    >>> anchor_intervals(200, PreprocessConfig()), anchor_intervals(40, PreprocessConfig())
+    ([48, 64, 96, 128, 192], [])
+    """
+    return explicit_anchors(resolve_for_clip(config, num_frames))
+
+
+def _direct_intervals(num_frames: int, config: PreprocessConfig) -> list[int]:
+    """Sorted |i - j| with direct flow, for a config already resolved for the clip."""
     longest = effective_max_interval(num_frames, config)
     if config.schedule == "all":
-        intervals = range(1, longest + 1)
+        dense = set(range(1, longest + 1))
     else:
-        intervals = sorted({int(d) for d in config.window_intervals if int(d) <= longest})
-    return sum(2 * (num_frames - d) for d in intervals)
+        dense = {int(d) for d in config.window_intervals if int(d) <= longest}
+    return sorted(dense | set(explicit_anchors(config)))

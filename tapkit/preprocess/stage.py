@@ -99,8 +99,9 @@ def preprocess(
     # before anything is hashed, so the key is that of the equivalent explicit config.
     config = resolve_for_clip(config, num_frames)
     if config != requested:
-        log.info("preprocess: schedule %s -> %s (max interval %s), match budget %d for %d "
-                 "frames", requested.schedule, config.schedule, config.max_interval,
+        log.info("preprocess: schedule %s -> %s (max interval %s, anchors %s), match budget "
+                 "%d for %d frames", requested.schedule, config.schedule, config.max_interval,
+                 config.anchor_intervals if isinstance(config.anchor_intervals, list) else "none",
                  config.match_budget, num_frames)
 
     frames_hash = array_hash(frames)
@@ -188,6 +189,7 @@ def _write_manifest(
             "width": int(shape[2]),
             "schedule": config.schedule,
             "max_interval": schedule.max_interval,
+            "anchor_intervals": list(schedule.anchors),
             "chain": bool(config.chain),
             "direct_pairs": [list(p) for p in schedule.direct],
             "chained_only_pairs": [list(p) for p in schedule.chained_only],

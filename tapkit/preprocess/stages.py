@@ -227,7 +227,7 @@ def counts_stage(schedule: FlowSchedule, store: c.FlowCache, config: PreprocessC
         if (i, j) in direct:
             stored = store.read_direct(i, j, flow=False)
             occluded, cycle = stored.occluded_reliable, stored.cycle_valid
-        if config.chain:
+        if config.chain and abs(i - j) <= schedule.max_interval:  # anchors are not chained
             cycle = store.read_chain(i, j, values=False).valid
         counts.add(i, j, cycle | occluded)
     # count_maps.npy first: counts.npz is the completion marker of this stage.

@@ -98,6 +98,8 @@ class Supervision:
         self._direct = {tuple(p) for p in manifest["direct_pairs"]}
         self._chained_only = {tuple(p) for p in manifest["chained_only_pairs"]}
         self._chain = bool(manifest["chain"])
+        # Pairs further apart than the dense window are anchors: direct flow, never chained.
+        self._dense_interval = int(manifest.get("max_interval") or self.num_frames)
         self._flow_pairs = sorted(self._direct | self._chained_only)
         self._match_dir = Path(match_dir) if match_dir is not None else None
         self._match_pairs: list[Pair] = []
@@ -137,7 +139,7 @@ class Supervision:
                 hint="check has_flow(i, j) or flow_pairs() first, or raise preprocess.max_interval",
             )
         direct = self._cache.read_direct(*pair) if pair in self._direct else None
-        if not self._chain:
+        if not self._chained(pair):
             assert direct is not None
             return PairFlow(direct.flow, direct.cycle_valid, direct.occluded_reliable, False)
         chained = self._cache.read_chain(*pair)
@@ -161,9 +163,13 @@ class Supervision:
             direct = self._cache.read_direct(*pair, flow=False)
             occluded = direct.occluded_reliable
             cycle = direct.cycle_valid
-        if self._chain:
+        if self._chained(pair):
             cycle = self._cache.read_chain(*pair, values=False).valid
         return cycle | occluded
+
+    def _chained(self, pair: Pair) -> bool:
+        """Whether the pair's flow went through chaining (an anchor pair's did not)."""
+        return self._chain and abs(pair[0] - pair[1]) <= self._dense_interval
 
     # Statistics ------------------------------------------------------------------------------
 

@@ -149,3 +149,28 @@ class TestEdgeCases:
                 progress=False,
             )
         assert flow.pairs == []
+
+
+def test_anchor_pairs_have_direct_flow_and_are_never_chained(clip, make_flow, make_matcher,
+                                                             tmp_path):
+    """An anchor interval beyond the dense window gets the supervisor's own flow (no chained
+    file exists for it), its validity is the cycle check's, and the counts and matches see it."""
+    config = PreprocessConfig(schedule="window", window_intervals=[1, 2], max_interval=3,
+                              anchor_intervals=[6], min_match_interval=2, match_max_interval=3)
+    supervision = preprocess(clip, make_flow(clip.frames), make_matcher(clip.frames), None,
+                             config, tmp_path, progress=False)
+    assert supervision.manifest["anchor_intervals"] == [6]
+    assert supervision.has_flow(0, 6) and supervision.has_flow(7, 1)
+    assert not supervision.has_flow(0, 4) and not supervision.has_flow(0, 7)
+    anchor = supervision.flow(0, 6)
+    assert not anchor.chained
+    np.testing.assert_allclose(anchor.flow, np.broadcast_to([9.0, -3.0], anchor.flow.shape))
+    assert np.array_equal(anchor.valid, supervision.valid_mask(0, 6))
+    assert anchor.valid.mean() > 0.5  # the translation is cycle-consistent
+    assert supervision.pair_stats()[0, 6] == int(anchor.valid.sum())
+    # metrics.json's runtime.supervision says which anchors the run had.
+    from tapkit.engine.fit import supervision_record
+
+    assert supervision_record(supervision)["anchor_intervals"] == [6]
+    # Matches: within match_max_interval, and at the anchors (pairs with flow to check them).
+    assert {abs(i - j) for i, j in supervision.match_pairs()} == {2, 3, 6}
