@@ -154,16 +154,6 @@ def flow_calls(num_frames: int, config: PreprocessConfig) -> int:
     return sum(2 * (num_frames - d) for d in _direct_intervals(num_frames, config))
 
 
-def anchor_intervals(num_frames: int, config: PreprocessConfig) -> list[int]:
-    """The intervals beyond the dense window that get direct flow only (resolved for the clip:
-    :func:`~tapkit.preprocess.config.resolve_for_clip`).
-
-    >>> anchor_intervals(200, PreprocessConfig()), anchor_intervals(40, PreprocessConfig())
-    ([48, 64, 96, 128, 192], [])
-    """
-    return explicit_anchors(resolve_for_clip(config, num_frames))
-
-
 def _direct_intervals(num_frames: int, config: PreprocessConfig) -> list[int]:
     """Sorted |i - j| with direct flow, for a config already resolved for the clip."""
     longest = effective_max_interval(num_frames, config)
