@@ -77,8 +77,11 @@ class _FlowTable:
     """Per-pixel flow and validity of every flow pair, gathered at sampled pixels.
 
     Preloaded: one float32 [P, H*W, 2] tensor and one uint8 [P, H*W] validity tensor (bit 0:
-    cycle-consistent, bit 1: occluded-but-reliable), indexed by ``pair_index[i, j]``. Lazy: the
-    same per pair, loaded from the supervision on first use into an LRU cache.
+    cycle-consistent, bit 1: occluded-but-reliable), indexed by ``pair_index[i, j]``. Lazy:
+    a supervision that offers ``flow_at(i, j, pixels)`` (the on-disk
+    :class:`~tapkit.preprocess.supervision.Supervision`) is read at the sampled pixels only
+    (a pair is 740 KB at 320x256 and a step uses ~1 KB of it); any other is read a pair at a
+    time into an LRU cache of ``cache_pairs`` pairs. The three give the same values.
     """
 
     def __init__(
@@ -133,8 +136,16 @@ class _FlowTable:
             rows = self.pair_index[frames_i, frames_j].unsqueeze(1)
             return self.flow[rows, pixels], self.bits[rows, pixels]
         flows, bits = [], []
+        read_at = getattr(self.supervision, "flow_at", None)
         for b in range(len(frames_i)):
-            flow, bit = self._lazy(int(frames_i[b]), int(frames_j[b]))
+            i, j = int(frames_i[b]), int(frames_j[b])
+            if read_at is not None:
+                flow, cycle, occluded = read_at(i, j, pixels[b].numpy())
+                bit = (cycle.astype(np.uint8) * _CYCLE) | (occluded.astype(np.uint8) * _OCCLUDED)
+                flows.append(torch.from_numpy(flow))
+                bits.append(torch.from_numpy(bit))
+                continue
+            flow, bit = self._lazy(i, j)
             flows.append(flow[pixels[b]])
             bits.append(bit[pixels[b]])
         return torch.stack(flows), torch.stack(bits)

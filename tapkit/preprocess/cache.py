@@ -238,6 +238,69 @@ def unpack(bits: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
     return np.unpackbits(bits, count=count).reshape(shape).astype(bool)
 
 
+def bits_at(bits: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """bool [N]: the bits at flat ``index`` (int [N]) of a :func:`pack` ed mask, without
+    unpacking it (``unpack(bits, shape).reshape(-1)[index]``)."""
+    index = np.asarray(index, np.int64)
+    return ((np.asarray(bits[index >> 3], np.int64) >> (7 - (index & 7))) & 1).astype(bool)
+
+
+#: Set bits of every byte value.
+_POPCOUNT = np.array([bin(value).count("1") for value in range(256)], np.int64)
+
+
+def rank_at(bits: np.ndarray, index: np.ndarray) -> np.ndarray:
+    """int64 [N]: how many bits are set before each flat ``index`` of a packed mask, i.e. the
+    row of a pixel among the mask's pixels in row-major order (the row of its value in a
+    chain file's ``values``)."""
+    index = np.asarray(index, np.int64)
+    per_byte = _POPCOUNT[np.asarray(bits)]
+    before = np.cumsum(per_byte) - per_byte  # set bits in the bytes before each byte
+    byte = np.asarray(bits[index >> 3], np.int64)
+    # np.packbits puts a byte's first pixel in its highest bit: the k pixels before
+    # position k of its byte are its k highest bits (byte >> 8 is 0 for k = 0).
+    return before[index >> 3] + _POPCOUNT[byte >> (8 - (index & 7))]
+
+
+def npz_members(path: Path) -> dict[str, np.ndarray]:
+    """Read-only, memory-mapped views of the arrays of an uncompressed npz (what
+    :func:`save_npz` writes): indexing a view reads only the pages it touches.
+
+    Why: a training step needs a pair's flow at about a hundred of its pixels, and
+    ``np.load`` copies the whole pair (740 KB at 320x256) to give them. The views share one
+    memory map of the file, which lives as long as they do.
+
+    Raises:
+        ValueError: a member is compressed, or not a plain array (not written by save_npz).
+    """
+    with zipfile.ZipFile(path) as archive:
+        infos = archive.infolist()
+    raw = np.memmap(path, dtype=np.uint8, mode="r")
+    members: dict[str, np.ndarray] = {}
+    for info in infos:
+        if info.compress_type != zipfile.ZIP_STORED:
+            raise ValueError(f"member {info.filename} is compressed")
+        local = raw[info.header_offset : info.header_offset + 30].tobytes()
+        name_length = int.from_bytes(local[26:28], "little")
+        extra_length = int.from_bytes(local[28:30], "little")
+        start = info.header_offset + 30 + name_length + extra_length
+        header = io.BytesIO(raw[start : start + min(info.file_size, 65_536)].tobytes())
+        version = np.lib.format.read_magic(header)
+        read_header = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                       else np.lib.format.read_array_header_2_0)
+        shape, fortran, dtype = read_header(header)
+        if dtype.hasobject:
+            raise ValueError(f"member {info.filename} holds Python objects")
+        offset = start + header.tell()
+        if offset + int(np.prod(shape)) * dtype.itemsize > raw.size:
+            raise ValueError(f"member {info.filename} is truncated")
+        members[info.filename.removesuffix(".npy")] = np.ndarray(
+            shape, dtype, buffer=raw, offset=start + header.tell(),
+            order="F" if fortran else "C",
+        )
+    return members
+
+
 def pair_name(i: int, j: int) -> str:
     return f"{i:05d}_{j:05d}.npz"
 
@@ -285,6 +348,21 @@ class FlowCache:
                 occluded_reliable=unpack(data["occluded_reliable"], self.shape),
             )
 
+    def direct_at(
+        self, i: int, j: int, pixels: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The stored direct flow at flat ``pixels`` (int [N]), read without loading the pair.
+
+        Returns:
+            flow float32 [N, 2], cycle_valid bool [N], occluded_reliable bool [N].
+        """
+        path = self.direct_path(i, j)
+        with reading(path):
+            data = npz_members(path)
+            flow = np.array(data["flow"].reshape(-1, 2)[pixels], np.float32)
+            return (flow, bits_at(data["cycle_valid"], pixels),
+                    bits_at(data["occluded_reliable"], pixels))
+
     # chained flows
     def chain_path(self, i: int, j: int) -> Path:
         return self.chain_dir / pair_name(i, j)
@@ -305,6 +383,25 @@ class FlowCache:
                 replaced=unpack(data["replaced"], self.shape),
                 values=np.asarray(data["values"]) if values else np.zeros((0, 2), np.float32),
             )
+
+
+    def chain_at(
+        self, i: int, j: int, pixels: np.ndarray, flow: np.ndarray
+    ) -> np.ndarray:
+        """The chain's validity at flat ``pixels`` (int [N]); ``flow`` (float32 [N, 2], the
+        direct flow there, zeros for a chained-only pair) gets the chained values where the
+        chain replaced it, in place. Same values as ``read_chain(i, j).flow(direct)``.
+
+        Returns:
+            valid bool [N], the chain mask V at the pixels.
+        """
+        path = self.chain_path(i, j)
+        with reading(path):
+            data = npz_members(path)
+            replaced = bits_at(data["replaced"], pixels)
+            rows = rank_at(data["replaced"], pixels[replaced])
+            flow[replaced] = data["values"][rows]
+            return bits_at(data["valid"], pixels)
 
 
 def readable(path: Path) -> bool:

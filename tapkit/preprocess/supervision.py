@@ -153,6 +153,38 @@ class Supervision:
             bool(chained.replaced.any()),
         )
 
+    def flow_at(
+        self, i: int, j: int, pixels: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``flow(i, j)`` at flat pixel indices only, reading only those pixels from disk.
+
+        Why: training draws ~100 pixels of each of 8 pairs a step, and on a long clip the
+        pairs do not fit in memory; reading a whole pair for them cost 4-10 ms (200 frames).
+
+        Args:
+            pixels: int [N], flat indices ``y * W + x``.
+
+        Returns:
+            flow float32 [N, 2], cycle_valid bool [N], occluded_reliable bool [N]: the same
+            values as ``flow(i, j)``'s ``flow``, ``cycle_valid`` and ``occluded_reliable``
+            at those pixels.
+
+        Raises:
+            MissingPairError: the pair has no flow.
+        """
+        pair = (int(i), int(j))
+        if not self.has_flow(*pair):
+            self.flow(*pair)  # raises the MissingPairError that names the pair
+        pixels = np.asarray(pixels, np.int64).reshape(-1)
+        if pair in self._direct:
+            flow, cycle, occluded = self._cache.direct_at(*pair, pixels)
+        else:
+            flow = np.zeros((len(pixels), 2), np.float32)
+            occluded = np.zeros(len(pixels), bool)
+        if self._chained(pair):
+            cycle = self._cache.chain_at(*pair, pixels, flow)
+        return flow, cycle, occluded
+
     def valid_mask(self, i: int, j: int) -> np.ndarray:
         """bool [H, W]: ``flow(i, j).valid`` without reading the flow itself (cheap)."""
         pair = (int(i), int(j))

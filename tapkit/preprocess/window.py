@@ -87,6 +87,14 @@ class SupervisionWindow:
                 hint="check has_flow(i, j) or flow_pairs() first")
         return self.base.flow(self.start + int(i), self.start + int(j))
 
+    def flow_at(
+        self, i: int, j: int, pixels: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``flow(i, j)`` at flat pixels only (:meth:`Supervision.flow_at`)."""
+        if not self.has_flow(i, j):
+            self.flow(i, j)  # raises the MissingPairError that names the pair
+        return self.base.flow_at(self.start + int(i), self.start + int(j), pixels)
+
     def valid_mask(self, i: int, j: int) -> np.ndarray:
         if not self.has_flow(i, j):
             return np.zeros((self.height, self.width), bool)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from tapkit.preprocess import MissingPairError, PairFlow, PreprocessConfig, Supervision, preprocess
 from tapkit.types import Matches
@@ -174,3 +175,68 @@ def test_anchor_pairs_have_direct_flow_and_are_never_chained(clip, make_flow, ma
     assert supervision_record(supervision)["anchor_intervals"] == [6]
     # Matches: within match_max_interval, and at the anchors (pairs with flow to check them).
     assert {abs(i - j) for i, j in supervision.match_pairs()} == {2, 3, 6}
+
+
+class TestFlowAtPixels:
+    """``flow_at`` reads a pair at a few pixels from the memory-mapped file: the same values
+    as the whole pair, for direct, chained (some pixels replaced), chained-only and anchor
+    pairs."""
+
+    def _check(self, supervision, rng):
+        hw = supervision.height * supervision.width
+        for i, j in supervision.flow_pairs():
+            whole = supervision.flow(i, j)
+            for pixels in (rng.integers(0, hw, 97), np.arange(hw)):
+                flow, cycle, occluded = supervision.flow_at(i, j, pixels)
+                assert flow.dtype == np.float32 and flow.shape == (len(pixels), 2)
+                assert np.array_equal(flow, whole.flow.reshape(-1, 2)[pixels])
+                assert np.array_equal(cycle, whole.cycle_valid.reshape(-1)[pixels])
+                assert np.array_equal(occluded, whole.occluded_reliable.reshape(-1)[pixels])
+
+    def test_every_pair_kind(self, supervision):
+        chained = [p for p in supervision.flow_pairs() if supervision.flow(*p).chained]
+        assert chained and len(chained) < len(supervision.flow_pairs())
+        self._check(supervision, np.random.default_rng(0))
+
+    def test_anchor_pairs(self, clip, make_flow, tmp_path):
+        config = PreprocessConfig(schedule="window", window_intervals=[1, 2], max_interval=3,
+                                  anchor_intervals=[6])
+        supervision = preprocess(clip, make_flow(clip.frames), None, None, config, tmp_path,
+                                 progress=False)
+        self._check(supervision, np.random.default_rng(1))
+
+    def test_window_and_missing_pair(self, supervision):
+        from tapkit.preprocess.window import SupervisionWindow
+
+        window = SupervisionWindow(supervision, 2, 7)
+        pixels = np.array([0, 5, 600, 2239])
+        got = window.flow_at(1, 3, pixels)
+        want = supervision.flow_at(3, 5, pixels)
+        assert all(np.array_equal(a, b) for a, b in zip(got, want))
+        with pytest.raises(MissingPairError, match=r"\(0, 7\)"):
+            supervision.flow_at(0, 7, pixels)
+        with pytest.raises(MissingPairError, match="window"):
+            window.flow_at(0, 6, pixels)
+
+    def test_damaged_file_is_named_and_removed(self, supervision):
+        from tapkit.errors import DataError
+
+        path = supervision.cache_dir / "direct" / "00002_00003.npz"
+        path.write_bytes(path.read_bytes()[:1000])
+        with pytest.raises(DataError, match="00002_00003.npz"):
+            supervision.flow_at(2, 3, np.array([1, 2, 3]))
+        assert not path.exists()
+
+    def test_lazy_sampler_reads_pixels_and_equals_preloaded(self, supervision):
+        from tapkit.components.loss import Sampling
+        from tapkit.engine.config import TrainConfig
+        from tapkit.engine.sampling import PairSampler
+
+        frames = np.zeros((8, 40, 56, 3), np.uint8)
+        train = TrainConfig(steps=50, pairs_per_step=6, points_per_pair=64, seed=5)
+        eager = PairSampler(supervision, frames, train, Sampling(), preload=True)
+        lazy = PairSampler(supervision, frames, train, Sampling(), preload=False)
+        for index in (0, 7, 49):
+            a, b = eager.sample(index), lazy.sample(index)
+            assert torch.equal(a.xy_j, b.xy_j) and torch.equal(a.flow_valid, b.flow_valid)
+        assert not lazy.flows._cache  # flow_at was used: no whole pair was loaded
