@@ -88,6 +88,7 @@ register_rules(PreprocessConfig, {
     "all_pairs_max_frames": _COUNT, "match_budget_per_frame": positive(optional=True),
     "match_max_interval": at_least(1, integer=True, optional=True),
     "max_interval": at_least(1, integer=True, optional=True), "batch_pairs": _COUNT,
+    "chain_threads": at_least(1, integer=True, optional=True),
     "cycle_threshold": positive(), "occlusion_factor": positive(),
     "occlusion_max_interval": _NON_NEGATIVE_INT, "appearance_min_interval": _COUNT,
     "appearance_patch": Rule(lambda v: isinstance(v, int) and v >= 1 and v % 2 == 1,

@@ -30,7 +30,9 @@ MATCH_FIELDS: tuple[str, ...] = (
 
 #: Fields that change nothing on disk (how the work is batched or reported), and the rules
 #: :func:`resolve_for_clip` turns into explicit values (which are what is hashed).
-NON_KEY_FIELDS: tuple[str, ...] = ("batch_pairs", "all_pairs_max_frames", "match_budget_per_frame")
+NON_KEY_FIELDS: tuple[str, ...] = (
+    "batch_pairs", "chain_threads", "all_pairs_max_frames", "match_budget_per_frame",
+)
 
 #: Fields hashed only when set (not None): a config that leaves them unset keeps the key it
 #: had before they existed.
@@ -62,6 +64,8 @@ class PreprocessConfig:
     #     window, doubling (48, 64, 96, 128, 192, ...) below T; null: none (the old schedule)
     batch_pairs: int = 8  # ordered pairs per flow-supervisor call: batch_pairs // 2 frame pairs,
     #                       each in both directions (at least one pair)
+    chain_threads: int | None = None  # chaining sweeps run at once (numpy and OpenCV release
+    #                                   the GIL; null: the CPUs this process may use, at most 8)
 
     # Filtering (docs/reference.md §5.3) -------------------------------------------------
     cycle_threshold: float = 3.0  # px: forward-backward discrepancy below this is consistent
@@ -125,6 +129,10 @@ class PreprocessConfig:
             raise ValueError(f"preprocess.max_interval must be >= 1, got {self.max_interval}")
         if self.batch_pairs < 1:
             raise ValueError(f"preprocess.batch_pairs must be >= 1, got {self.batch_pairs}")
+        if self.chain_threads is not None and self.chain_threads < 1:
+            raise ValueError(
+                f"preprocess.chain_threads must be >= 1 (or null), got {self.chain_threads}"
+            )
         if self.appearance_patch < 1 or self.appearance_patch % 2 == 0:
             raise ValueError("preprocess.appearance_patch must be a positive odd number")
         if self.all_pairs_max_frames < 1:

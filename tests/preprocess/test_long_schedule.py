@@ -147,7 +147,7 @@ def test_an_explicit_config_hashes_the_fields_it_always_had():
     flow_fields = c.flow_key_document("f", FakeFlow(), config)["preprocess"]
     match_fields = c.match_key_document(FakeFlow(), config)["preprocess"]
     new = {"all_pairs_max_frames", "match_budget_per_frame", "match_max_interval",
-           "anchor_intervals"}
+           "anchor_intervals", "chain_threads"}
     assert not new & (set(flow_fields) | set(match_fields))
     old = {f.name for f in dataclasses.fields(PreprocessConfig)} - new - {"batch_pairs"}
     assert set(flow_fields) | set(match_fields) == old

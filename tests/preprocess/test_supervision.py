@@ -240,3 +240,21 @@ class TestFlowAtPixels:
             a, b = eager.sample(index), lazy.sample(index)
             assert torch.equal(a.xy_j, b.xy_j) and torch.equal(a.flow_valid, b.flow_valid)
         assert not lazy.flows._cache  # flow_at was used: no whole pair was loaded
+
+
+def test_chaining_threads_write_the_same_cache(clip, make_flow, tmp_path):
+    """Sweeps chained side by side write byte-identical files to one thread's, under the same
+    cache key (preprocess.chain_threads changes nothing on disk)."""
+    stores = []
+    for threads in (1, 3):
+        config = PreprocessConfig(schedule="window", window_intervals=[1, 2], max_interval=5,
+                                  chain_threads=threads)
+        stores.append(preprocess(clip, make_flow(clip.frames), None, None, config,
+                                 tmp_path / str(threads), progress=False).cache_dir)
+    assert stores[0].name == stores[1].name
+    files = sorted(p.name for p in (stores[0] / "chain").iterdir())
+    assert files and files == sorted(p.name for p in (stores[1] / "chain").iterdir())
+    for name in files:
+        assert (stores[0] / "chain" / name).read_bytes() == (stores[1] / "chain" / name).read_bytes()
+    with pytest.raises(ValueError, match="chain_threads"):
+        PreprocessConfig(chain_threads=0)
