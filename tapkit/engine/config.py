@@ -286,9 +286,11 @@ class TrainConfig:
     #                                that start on a tool pixel (when it has any; reference 0)
     match_decay: bool = False  # match points get the pair's interval decay (reference: yes,
     #                            which mutes the long-term loss where it matters, docs/reference.md §7.7)
-    # preload flows (torch, in RAM) when they fit; else load lazily
+    # preload flows (torch, in RAM) when they fit; else read lazily (the on-disk supervision
+    # at the sampled pixels only, memory-mapped)
     preload_max_mb: int = field(default=3072, metadata=NOT_TRAINED)
-    # frame pairs kept in memory when loading lazily
+    # frame pairs kept in memory when reading lazily from a supervision that can only give
+    # whole pairs (one without flow_at, e.g. a third party's)
     lazy_cache_pairs: int = field(default=256, metadata=NOT_TRAINED)
     grad_clip: float = 0.0  # global-norm gradient clipping (0 = off)
     precision: str = "auto"  # "auto" (bf16-mixed where the hardware runs bf16 natively, else

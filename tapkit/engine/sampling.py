@@ -30,8 +30,10 @@ seeded from those three numbers. The sampler therefore has no hidden state, a re
 draws, and DataLoader workers can split the indices between them.
 
 Everything a step reads is a torch tensor in memory: the frames, masks, count-map weights,
-mask fields and matches always; the flows when they fit in ``train.preload_max_mb``, else
-they are loaded per pair on first use and kept in an LRU cache of ``train.lazy_cache_pairs``.
+mask fields and matches always; the flows when they fit in ``train.preload_max_mb``. Else
+they are read at the sampled pixels only (``supervision.flow_at``, memory-mapped files), or,
+from a supervision without ``flow_at``, a pair at a time into an LRU cache of
+``train.lazy_cache_pairs`` pairs.
 """
 
 from __future__ import annotations
