@@ -134,7 +134,30 @@ def score(clip: Clip, tracks: Tracks, eval_config: Any, data: Any) -> dict[str, 
     )
     if protocol != str(eval_config.protocol):
         scores["protocol"]["requested"] = str(eval_config.protocol)
+    why = unscored_reason(scores["counts"], clip, data)
+    if why is not None:
+        log.warning("%s", why)
+        scores["unscored"] = why
     return scores
+
+
+def unscored_reason(counts: dict[str, Any], clip: Clip, data: Any) -> str | None:
+    """Why a run with ground truth scored nothing (its metrics are NaN), or None.
+
+    Sparse labels (e.g. BADJA's on 10 irregular frames of 50) can all be dropped by a frame
+    selection; the metrics then have no entry to count, and a NaN without a reason reads as a
+    bug. The message names the clip, the frames kept and the knobs that chose them.
+    """
+    total = counts.get("all") or {}
+    if int(total.get("points", 0)) == 0 or int(total.get("evaluated", 0)) > 0:
+        return None
+    knobs = [f"data.{key}={getattr(data, key)}" for key in ("stride", "max_frames")
+             if getattr(data, key, None) not in (None, 1)]
+    cause = (f"the frame selection ({', '.join(knobs)}) kept no labelled frame after the "
+             "query frames: lower it" if knobs else
+             "the ground truth has no labelled entry after the query frames")
+    return (f"{clip.name}: nothing to score in the {clip.num_frames} frames kept ({cause}); "
+            "the metrics are NaN")
 
 
 def write_overlay(
@@ -171,6 +194,8 @@ def format_summary(metrics: dict[str, Any], run_dir: Path) -> str:
             cells = "".join(f"{100 * row[m]:>10.1f}" for m in TABLE_METRICS)
             lines.append(f"  {group:<8}{cells}")
         lines.append(f"  (percent; protocol {metrics['protocol'].get('name', '?')})")
+        if metrics.get("unscored"):
+            lines.append(f"  {metrics['unscored']}")
     else:
         lines.append("  no ground truth: tracks written, not scored")
     timing = metrics.get("timing", {})

@@ -52,6 +52,33 @@ class TestReadSparse:
         clip = read_sparse(tmp_path / "clip", stride=2)
         assert clip.num_frames == 3 and clip.truth.labelled.all(axis=0)[[0, 2]].all()
 
+    def test_a_stride_that_drops_every_label_says_so(self, tmp_path, helpers):
+        """Labels on frames 0, 2, 4; stride 3 keeps 0 and 3: only the query frame is
+        labelled, so nothing is scored, and the run says why instead of a bare NaN."""
+        from types import SimpleNamespace
+
+        from tapkit.pipeline.stages import format_summary, score
+        from tapkit.types import Tracks
+
+        _write_sparse(tmp_path / "clip", helpers)
+        clip = read_sparse(tmp_path / "clip", stride=3)
+        truth = clip.truth
+        tracks = Tracks(xy=truth.tracks.xy.copy(), occluded=truth.tracks.occluded.copy())
+        data = SimpleNamespace(kind="sparse", stride=3, max_frames=None)
+        eval_config = SimpleNamespace(protocol="tapvid_first", oob_rule="fixed",
+                                      temporal_coherence=False)
+        scores = score(clip, tracks, eval_config, data)
+        assert scores["counts"]["all"]["evaluated"] == 0
+        assert "data.stride=3" in scores["unscored"] and "clip" in scores["unscored"]
+        metrics = {"method": "m", "sequence": "clip", "components": {}, "timing": {},
+                   **scores}
+        assert scores["unscored"] in format_summary(metrics, tmp_path)
+        # With every frame kept, the same labels are scored and no reason is given.
+        full = read_sparse(tmp_path / "clip")
+        tracks = Tracks(xy=full.truth.tracks.xy.copy(), occluded=full.truth.tracks.occluded.copy())
+        assert "unscored" not in score(full, tracks, eval_config,
+                                       SimpleNamespace(kind="sparse", stride=1, max_frames=None))
+
     def test_horsejump_high(self, real_data):
         folder = real_data / "horsejump-high"
         if not folder.is_dir():
