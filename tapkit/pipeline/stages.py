@@ -151,8 +151,9 @@ def unscored_reason(counts: dict[str, Any], clip: Clip, data: Any) -> str | None
     total = counts.get("all") or {}
     if int(total.get("points", 0)) == 0 or int(total.get("evaluated", 0)) > 0:
         return None
-    knobs = [f"data.{key}={getattr(data, key)}" for key in ("stride", "max_frames")
-             if getattr(data, key, None) not in (None, 1)]
+    stride, max_frames = getattr(data, "stride", 1), getattr(data, "max_frames", None)
+    knobs = ([f"data.stride={stride}"] if stride not in (None, 1) else []) + (
+        [f"data.max_frames={max_frames}"] if max_frames is not None else [])
     cause = (f"the frame selection ({', '.join(knobs)}) kept no labelled frame after the "
              "query frames: lower it" if knobs else
              "the ground truth has no labelled entry after the query frames")

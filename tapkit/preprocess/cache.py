@@ -295,7 +295,7 @@ def npz_members(path: Path) -> dict[str, np.ndarray]:
         if offset + int(np.prod(shape)) * dtype.itemsize > raw.size:
             raise ValueError(f"member {info.filename} is truncated")
         members[info.filename.removesuffix(".npy")] = np.ndarray(
-            shape, dtype, buffer=raw, offset=start + header.tell(),
+            shape, dtype, buffer=raw, offset=offset,
             order="F" if fortran else "C",
         )
     return members
@@ -383,7 +383,6 @@ class FlowCache:
                 replaced=unpack(data["replaced"], self.shape),
                 values=np.asarray(data["values"]) if values else np.zeros((0, 2), np.float32),
             )
-
 
     def chain_at(
         self, i: int, j: int, pixels: np.ndarray, flow: np.ndarray

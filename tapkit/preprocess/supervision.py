@@ -131,13 +131,7 @@ class Supervision:
             MissingPairError: the pair has no flow (outside the schedule or ``max_interval``).
         """
         pair = (int(i), int(j))
-        if not self.has_flow(*pair):
-            raise MissingPairError(
-                f"no flow for frame pair {pair} in {self.cache_dir} (schedule "
-                f"{self.manifest['schedule']!r}, max_interval {self.manifest['max_interval']}, "
-                f"{self.num_frames} frames)",
-                hint="check has_flow(i, j) or flow_pairs() first, or raise preprocess.max_interval",
-            )
+        self._require(pair)
         direct = self._cache.read_direct(*pair) if pair in self._direct else None
         if not self._chained(pair):
             assert direct is not None
@@ -173,8 +167,7 @@ class Supervision:
             MissingPairError: the pair has no flow.
         """
         pair = (int(i), int(j))
-        if not self.has_flow(*pair):
-            self.flow(*pair)  # raises the MissingPairError that names the pair
+        self._require(pair)
         pixels = np.asarray(pixels, np.int64).reshape(-1)
         if pair in self._direct:
             flow, cycle, occluded = self._cache.direct_at(*pair, pixels)
@@ -198,6 +191,16 @@ class Supervision:
         if self._chained(pair):
             cycle = self._cache.read_chain(*pair, values=False).valid
         return cycle | occluded
+
+    def _require(self, pair: Pair) -> None:
+        """Raise the MissingPairError that names ``pair`` when it has no flow."""
+        if not self.has_flow(*pair):
+            raise MissingPairError(
+                f"no flow for frame pair {pair} in {self.cache_dir} (schedule "
+                f"{self.manifest['schedule']!r}, max_interval {self.manifest['max_interval']}, "
+                f"{self.num_frames} frames)",
+                hint="check has_flow(i, j) or flow_pairs() first, or raise preprocess.max_interval",
+            )
 
     def _chained(self, pair: Pair) -> bool:
         """Whether the pair's flow went through chaining (an anchor pair's did not)."""

@@ -80,19 +80,22 @@ class SupervisionWindow:
         Raises:
             MissingPairError: the pair has no flow, or leaves the window.
         """
+        self._require(i, j)
+        return self.base.flow(self.start + int(i), self.start + int(j))
+
+    def _require(self, i: int, j: int) -> None:
+        """Raise the MissingPairError that names window pair (i, j) when it has no flow."""
         if not self.has_flow(i, j):
             raise MissingPairError(
                 f"no flow for window frame pair ({i}, {j}) (clip frames {self.start + int(i)}, "
                 f"{self.start + int(j)}; window [{self.start}, {self.stop}))",
                 hint="check has_flow(i, j) or flow_pairs() first")
-        return self.base.flow(self.start + int(i), self.start + int(j))
 
     def flow_at(
         self, i: int, j: int, pixels: np.ndarray
     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``flow(i, j)`` at flat pixels only (:meth:`Supervision.flow_at`)."""
-        if not self.has_flow(i, j):
-            self.flow(i, j)  # raises the MissingPairError that names the pair
+        self._require(i, j)
         return self.base.flow_at(self.start + int(i), self.start + int(j), pixels)
 
     def valid_mask(self, i: int, j: int) -> np.ndarray:
