@@ -47,7 +47,7 @@ from common import (  # noqa: E402
     write_json,
 )
 
-METHODS = ("flow_chain", "mft", "tool_chain", "surgmotion")
+METHODS = ("flow_chain", "mft", "tool_chain", "surgmotion", "omnimotion")
 FRAMES = (40, 100, 200, 500)
 #: ``--quick``: tiny clips and two steps; proves the path works, measures nothing.
 QUICK = ("preset=test", "data.width=96", "data.height=80", "train.steps=2")
