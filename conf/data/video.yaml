@@ -11,6 +11,9 @@ grid_step: 16           # grid spacing in pixels, used when no queries are given
 grid_frame: 0           # the frame the grid is queried at
 grid_margin: null       # grid distance from the border in pixels; null: grid_step / 2
 mask_threshold: 127     # mask pixel (summed over RGB) above this is a tool
+stream: auto            # decode frames when used, not held: auto = when data.resolution
+                        # is smaller and the decoded frames would pass stream_above_mb
+stream_above_mb: 1024
 resolution: null        # working [w, h] (one may be -1 to keep the aspect ratio); null: input size
 max_frames: null        # keep at most this many frames (after stride); null: all
 stride: 1               # keep every stride-th frame

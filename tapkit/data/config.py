@@ -74,6 +74,10 @@ class VideoDataConfig(DataConfig):
     grid_frame: int = 0  # the frame the grid is queried at
     grid_margin: float | None = None  # grid distance from the border; null: grid_step / 2
     mask_threshold: float = 127  # mask pixel (summed over RGB) above this is a tool
+    # Decode the input frames when used instead of holding them (tapkit.data.stream): auto
+    # streams when the working size is smaller and the decoded frames pass stream_above_mb.
+    stream: Any = "auto"  # auto, true or false
+    stream_above_mb: float = 1024
 
 
 @dataclass

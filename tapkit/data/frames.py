@@ -28,6 +28,7 @@ __all__ = [
     "check_frame_numbering",
     "decode_image",
     "list_frame_files",
+    "list_frame_folder",
     "natural_key",
     "read_frame_files",
     "read_frames",
@@ -324,6 +325,22 @@ def read_image(path: str | os.PathLike, what: str = "frame") -> np.ndarray:
     return image
 
 
+def list_frame_folder(folder: Path) -> list[Path]:
+    """A frame folder's image files in frame order, checked (:func:`check_frame_numbering`).
+
+    Raises:
+        DataError: naming the folder when it holds no image or its numbering has a gap.
+    """
+    files = list_frame_files(folder)
+    if not files:
+        raise DataError(
+            f"frame folder {folder} holds no images ({', '.join(FRAME_SUFFIXES)})",
+            hint="point at the folder that holds the frames themselves",
+        )
+    check_frame_numbering(files, folder)
+    return files
+
+
 def read_frames(
     folder: str | os.PathLike,
     max_frames: int | None = None,
@@ -357,13 +374,7 @@ def read_frames(
         (3, 4, 5, 3)
     """
     folder = Path(folder)
-    files = list_frame_files(folder)
-    if not files:
-        raise DataError(
-            f"frame folder {folder} holds no images ({', '.join(FRAME_SUFFIXES)})",
-            hint="point at the folder that holds the frames themselves",
-        )
-    check_frame_numbering(files, folder)
+    files = list_frame_folder(folder)
     return read_frame_files(
         [files[i] for i in select_indices(len(files), max_frames, stride)],
         source=folder,

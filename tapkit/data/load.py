@@ -103,10 +103,8 @@ def _load_video(cfg: dc.VideoDataConfig, cache_dir: Path) -> Clip:
     from tapkit.data.frames import list_frame_files
     from tapkit.data.masks import read_masks
     from tapkit.data.queries import grid_queries, read_queries, validate_queries
-    from tapkit.data.video import read_frames_or_video
-
     path = resolve_path(cfg.path)
-    frames, fps = read_frames_or_video(path, max_frames=cfg.max_frames, stride=cfg.stride)
+    frames, fps = _video_frames(cfg, path)
     size = (frames.shape[2], frames.shape[1])
     masks = None
     mask_folder = _optional_path(cfg.masks)
@@ -139,6 +137,37 @@ def _load_video(cfg: dc.VideoDataConfig, cache_dir: Path) -> Clip:
         )
     name = path.stem if path.is_file() else path.name
     return Clip(name=name, frames=frames, masks=masks, queries=queries, fps=fps, source=str(path))
+
+
+def _video_frames(cfg: dc.VideoDataConfig, path: Path) -> tuple[Any, float]:
+    """The frames of ``data=video``: an array, or :class:`~tapkit.data.stream.LazyFrames`
+    when ``data.stream`` says to stream (:func:`~tapkit.data.stream.stream_wanted`). For
+    ``auto`` the decision is taken from the container's frame count and size before decoding,
+    so a clip read whole is decoded once, as before."""
+    import numpy as np
+
+    from tapkit.data.resolution import parse_work_size
+    from tapkit.data.stream import probe_frames, stream_wanted
+    from tapkit.data.video import read_frames_or_video
+
+    def wanted(count: int, size: tuple[int, int]) -> bool:
+        work = parse_work_size(cfg.resolution, size)
+        return stream_wanted(cfg.stream, count * size[0] * size[1] * 3, size, work,
+                             cfg.stream_above_mb)
+
+    select = dict(max_frames=cfg.max_frames, stride=cfg.stride)
+    if cfg.stream == "auto":
+        count, size = probe_frames(path, **select)
+        if count is not None and not wanted(count, size):
+            return read_frames_or_video(path, **select)
+    elif not stream_wanted(cfg.stream, 0, (1, 1), (1, 1), cfg.stream_above_mb):
+        return read_frames_or_video(path, **select)
+    frames, fps = read_frames_or_video(path, **select, lazy=True)
+    if not wanted(len(frames), (frames.shape[2], frames.shape[1])):
+        return np.asarray(frames), fps
+    logger.info("%s: %d frames of %dx%d streamed from disk (%.0f MB decoded, not held)", path,
+                len(frames), frames.shape[2], frames.shape[1], frames.nbytes / 2**20)
+    return frames, fps
 
 
 def _load_tapvid(cfg: dc.TapVidDataConfig, cache_dir: Path) -> Clip:

@@ -131,13 +131,20 @@ class WorkingResolution:
     # Arrays ------------------------------------------------------------------------------
 
     def resize_frames(self, frames: np.ndarray) -> np.ndarray:
-        """uint8 ``[T, H, W, 3]`` -> ``[T, h, w, 3]``: area averaging down, bilinear up."""
+        """uint8 ``[T, H, W, 3]`` -> ``[T, h, w, 3]``: area averaging down, bilinear up.
+
+        ``frames`` may be :class:`~tapkit.data.stream.LazyFrames`: they are then decoded one
+        at a time, so only the result is held (at the identity size, the decoded frames)."""
         import cv2
 
-        frames = np.asarray(frames)
+        from tapkit.data.stream import is_lazy
+
+        lazy = is_lazy(frames)
+        if not lazy:
+            frames = np.asarray(frames)
         self._check_size(frames.shape[2], frames.shape[1], "frames")
         if self.is_identity:
-            return frames
+            return np.asarray(frames) if lazy else frames
         w, h = self.work_size
         shrink = w <= self.input_size[0] and h <= self.input_size[1]
         interpolation = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
@@ -203,9 +210,14 @@ class WorkingResolution:
     def clip_to_work(self, clip: Clip) -> Clip:
         """The clip at the working resolution: frames, masks, queries and truth mapped.
 
-        The identity resolution returns ``clip`` itself.
+        The identity resolution returns ``clip`` itself (with its frames decoded when they
+        are streamed, :mod:`tapkit.data.stream`: the run works on arrays).
         """
+        from tapkit.data.stream import is_lazy
+
         if self.is_identity:
+            if is_lazy(clip.frames):
+                return dataclasses.replace(clip, frames=np.asarray(clip.frames))
             return clip
         return dataclasses.replace(
             clip,

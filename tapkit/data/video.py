@@ -6,13 +6,21 @@ import logging
 import math
 import os
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from tapkit.data.frames import read_frames, select_indices
+from tapkit.data.frames import list_frame_folder, read_frames, select_indices
 from tapkit.errors import DataError
 
-__all__ = ["DEFAULT_FPS", "VIDEO_SUFFIXES", "read_frames_or_video", "read_video"]
+__all__ = [
+    "DEFAULT_FPS",
+    "VIDEO_SUFFIXES",
+    "check_video_file",
+    "check_video_path",
+    "read_frames_or_video",
+    "read_video",
+]
 
 logger = logging.getLogger(__name__)
 
@@ -20,6 +28,21 @@ logger = logging.getLogger(__name__)
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".m4v")
 #: Frame rate assumed when a container does not say (and for frame folders).
 DEFAULT_FPS = 10.0
+
+
+def check_video_file(path: str | os.PathLike) -> Path:
+    """``path`` as a Path, if it is an existing file.
+
+    Raises:
+        DataError: naming it, if it is missing or not a file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DataError(
+            f"video file {path} does not exist" if not path.exists() else f"{path} is not a file",
+            hint="give the path of an mp4 / avi / mov file, or a folder of frames",
+        )
+    return path
 
 
 def read_video(
@@ -57,12 +80,7 @@ def read_video(
     """
     import cv2
 
-    path = Path(path)
-    if not path.is_file():
-        raise DataError(
-            f"video file {path} does not exist" if not path.exists() else f"{path} is not a file",
-            hint="give the path of an mp4 / avi / mov file, or a folder of frames",
-        )
+    path = check_video_file(path)
     # Validates stride and max_frames with the same messages as frame folders.
     select_indices(1, max_frames, stride)
     stride = int(stride or 1)
@@ -75,7 +93,7 @@ def read_video(
                 "its frames to a folder",
             )
         fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0)
-        frames: list[np.ndarray] = []
+        frames = _FrameStack(_kept_count_hint(capture, max_frames, stride))
         index = 0
         while max_frames is None or len(frames) < int(max_frames):
             if index % stride == 0:
@@ -111,15 +129,68 @@ def read_video(
     if not math.isfinite(fps) or fps <= 0:
         logger.info("%s: no frame rate in the container; assuming %.1f fps", path, DEFAULT_FPS)
         fps = DEFAULT_FPS
-    return np.stack(frames), fps / stride
+    return frames.array(), fps / stride
+
+
+def _kept_count_hint(capture: Any, max_frames: int | None, stride: int) -> int:
+    """The container's frame count after selection (0 when it gives none); a hint only."""
+    import cv2
+
+    raw = int(capture.get(cv2.CAP_PROP_FRAME_COUNT) or 0)
+    kept = -(-raw // stride) if raw > 0 else 0
+    return kept if max_frames is None else min(kept, int(max_frames))
+
+
+class _FrameStack:
+    """Frames appended into one preallocated [T, H, W, 3] buffer sized from the container's
+    count, so that a clip is not held twice (a list, then its stack) while it is read: a
+    600-frame 1080p clip is 3.7 GB. A count that is wrong costs a copy, not a wrong clip."""
+
+    def __init__(self, hint: int) -> None:
+        self.hint = max(int(hint), 0)
+        self.buffer: np.ndarray | None = None
+        self.extra: list[np.ndarray] = []
+        self.count = 0
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __getitem__(self, index: int) -> np.ndarray:  # only frames[0] is asked for
+        return self.buffer[index] if self.buffer is not None else self.extra[index]
+
+    def __bool__(self) -> bool:
+        return self.count > 0
+
+    def append(self, frame: np.ndarray) -> None:
+        if self.buffer is None and self.hint > 0:
+            self.buffer = np.empty((self.hint, *frame.shape), dtype=frame.dtype)
+        if self.buffer is not None and self.count < len(self.buffer):
+            self.buffer[self.count] = frame
+        else:
+            self.extra.append(frame)
+        self.count += 1
+
+    def array(self) -> np.ndarray:
+        if self.buffer is None:
+            return np.stack(self.extra)
+        if self.extra:
+            return np.concatenate([self.buffer, np.stack(self.extra)])
+        return self.buffer if self.count == len(self.buffer) else self.buffer[: self.count].copy()
 
 
 def read_frames_or_video(
     path: str | os.PathLike,
     max_frames: int | None = None,
     stride: int = 1,
+    lazy: bool = False,
 ) -> tuple[np.ndarray, float]:
     """Read a video file or a folder of frames, whichever ``path`` is.
+
+    Args:
+        path: a video file or a frame folder.
+        max_frames, stride: the frame selection (see :func:`read_video`).
+        lazy: return :class:`~tapkit.data.stream.LazyFrames` (decoded when used) instead of
+            an array.
 
     Returns:
         frames uint8 ``[T, H, W, 3]`` RGB and a frame rate (:data:`DEFAULT_FPS` / ``stride``
@@ -130,9 +201,26 @@ def read_frames_or_video(
     """
     path = Path(path)
     if path.is_dir():
-        return read_frames(path, max_frames=max_frames, stride=stride), DEFAULT_FPS / int(
-            stride or 1
-        )
+        if lazy:
+            from tapkit.data.stream import open_frame_files
+
+            files = list_frame_folder(path)
+            frames = open_frame_files(
+                [files[i] for i in select_indices(len(files), max_frames, stride)], source=path)
+        else:
+            frames = read_frames(path, max_frames=max_frames, stride=stride)
+        return frames, DEFAULT_FPS / int(stride or 1)
+    check_video_path(path)
+    if lazy:
+        from tapkit.data.stream import open_video
+
+        return open_video(path, max_frames=max_frames, stride=stride)
+    return read_video(path, max_frames=max_frames, stride=stride)
+
+
+def check_video_path(path: Path) -> None:
+    """Raise a :class:`DataError` naming ``path`` unless it is an existing file with a video
+    suffix (:data:`VIDEO_SUFFIXES`)."""
     if not path.exists():
         raise DataError(
             f"video or frame folder {path} does not exist",
@@ -144,4 +232,3 @@ def read_frames_or_video(
             f"{path} is neither a frame folder nor a video ({', '.join(VIDEO_SUFFIXES)})",
             hint="give a video file or the folder that holds the frames",
         )
-    return read_video(path, max_frames=max_frames, stride=stride)

@@ -89,6 +89,7 @@ def run_pipeline(cfg: Any, host: Any, run_dir: Path | None = None,
     from tapkit.data import WorkingResolution, load_clip, write_json, write_tracks
     from tapkit.data.atomic import atomic_write_text
     from tapkit.data.export import write_tracks_csv
+    from tapkit.data.stream import is_lazy
     from tapkit.engine.finite import check_finite_tracks
     from tapkit.pipeline import stages
     from tapkit.pipeline.components import ComponentBuilder, StageTimer
@@ -155,7 +156,8 @@ def run_pipeline(cfg: Any, host: Any, run_dir: Path | None = None,
     metrics: dict[str, Any] = {
         "sequence": clip.name, "source": clip.source, "method": settings.method,
         "frames": clip.num_frames, "frame_size": [clip.width, clip.height],
-        "working_size": [work_clip.width, work_clip.height], "queries": len(queries),
+        "working_size": [work_clip.width, work_clip.height],
+        "frames_streamed": is_lazy(clip.frames), "queries": len(queries),
         "device": settings.device, "components": builder.record.ran,
         "substitutions": builder.record.substitutions(), "runtime": dict(inputs.runtime),
         "outputs": outputs,

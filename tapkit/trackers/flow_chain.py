@@ -40,14 +40,18 @@ def adjacent_flows(
         (t+1 -> t).
     """
     video = torch.from_numpy(np.ascontiguousarray(frames))
-    forward, backward = [], []
-    for start in range(0, len(frames) - 1, batch_pairs):
-        stop = min(start + batch_pairs, len(frames) - 1)
+    steps, height, width = len(frames) - 1, frames.shape[1], frames.shape[2]
+    # Filled in place, not concatenated from a list: the flows are most of a long clip's
+    # memory (1.2 GB for 600 frames at 480x270), and a concatenation holds them twice.
+    forward = np.empty((max(steps, 0), height, width, 2), np.float32)
+    backward = np.empty_like(forward)
+    for start in range(0, steps, batch_pairs):
+        stop = min(start + batch_pairs, steps)
         a, b = video[start:stop].to(flow.device), video[start + 1 : stop + 1].to(flow.device)
         pair = flow(torch.cat([a, b]), torch.cat([b, a])).float().cpu().numpy()
-        forward.append(pair[: stop - start])
-        backward.append(pair[stop - start :])
-    return np.concatenate(forward), np.concatenate(backward)
+        forward[start:stop] = pair[: stop - start]
+        backward[start:stop] = pair[stop - start :]
+    return forward, backward
 
 
 def sample_flow(flow: np.ndarray, xy: np.ndarray) -> np.ndarray:

@@ -256,7 +256,10 @@ def check_tracks(frames: np.ndarray, tracks: Tracks, group: np.ndarray) -> np.nd
     Raises:
         TapkitError: shapes that do not agree, naming both.
     """
-    frames = np.asarray(frames)
+    from tapkit.data.stream import is_lazy
+
+    if not is_lazy(frames):  # streamed frames are checked by their shape, not decoded
+        frames = np.asarray(frames)
     if frames.ndim != 4 or frames.shape[-1] != 3 or frames.dtype != np.uint8:
         raise TapkitError(
             f"frames must be uint8 [T, H, W, 3] RGB, got {frames.dtype} {frames.shape}"

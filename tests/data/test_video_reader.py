@@ -84,3 +84,17 @@ class TestVideoErrors:
         with pytest.raises(DataError, match="at least 2") as info:
             read_video(tmp_path / "clip.mp4", stride=5)
         assert "clip.mp4" in str(info.value)
+
+
+@pytest.mark.parametrize("hint", [0, 3, 5, 9])
+def test_the_frame_buffer_holds_every_frame_whatever_the_container_counts(hint):
+    """read_video fills one buffer sized from the container's frame count (a hint: it can be
+    missing or wrong), so a clip is not held twice while it is read."""
+    from tapkit.data.video import _FrameStack
+
+    frames = [np.full((4, 6, 3), i, np.uint8) for i in range(5)]
+    stack = _FrameStack(hint)
+    for frame in frames:
+        stack.append(frame)
+    assert len(stack) == 5 and np.array_equal(stack[0], frames[0])
+    np.testing.assert_array_equal(stack.array(), np.stack(frames))
