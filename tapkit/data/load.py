@@ -103,6 +103,7 @@ def _load_video(cfg: dc.VideoDataConfig, cache_dir: Path) -> Clip:
     from tapkit.data.frames import list_frame_files
     from tapkit.data.masks import read_masks
     from tapkit.data.queries import grid_queries, read_queries, validate_queries
+    from tapkit.data.stream import is_lazy
     path = resolve_path(cfg.path)
     frames, fps = _video_frames(cfg, path)
     size = (frames.shape[2], frames.shape[1])
@@ -117,6 +118,7 @@ def _load_video(cfg: dc.VideoDataConfig, cache_dir: Path) -> Clip:
             threshold=cfg.mask_threshold,
             max_frames=cfg.max_frames,
             stride=cfg.stride,
+            lazy=is_lazy(frames),
         )
     query_file = _optional_path(cfg.queries)
     if query_file is not None:

@@ -128,6 +128,7 @@ def read_masks(
     threshold: float = DEFAULT_MASK_THRESHOLD,
     max_frames: int | None = None,
     stride: int = 1,
+    lazy: bool = False,
 ) -> np.ndarray:
     """Read a mask folder as bool ``[T, H, W]``.
 
@@ -142,6 +143,8 @@ def read_masks(
         threshold: a pixel whose channel sum exceeds this is a tool.
         max_frames: the selection applied to the frames, applied to the masks the same way.
         stride: as ``max_frames``.
+        lazy: return :class:`~tapkit.data.stream.LazyFrames` masks, read when used (with
+            streamed frames, :mod:`tapkit.data.stream`; needs ``size``).
 
     Returns:
         bool ``[T, H, W]``, True on instruments.
@@ -161,6 +164,13 @@ def read_masks(
             + (f" (max_frames={max_frames}, stride={stride})" if max_frames or stride != 1 else ""),
             hint="give one mask per frame",
         )
+
+    if lazy and files:
+        from tapkit.data.stream import open_mask_files
+
+        if size is None:
+            raise ValueError("read_masks(lazy=True) needs the frames' size")
+        return open_mask_files(files, folder, threshold, size)
 
     def sized(path: Path) -> tuple[Path, np.ndarray]:
         mask = read_mask(path, threshold)

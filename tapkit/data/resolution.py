@@ -157,10 +157,14 @@ class WorkingResolution:
         """bool ``[T, H, W]`` -> ``[T, h, w]``, nearest neighbour (pixel-centre exact)."""
         import cv2
 
-        masks = np.asarray(masks, dtype=bool)
+        from tapkit.data.stream import is_lazy
+
+        lazy = is_lazy(masks)  # streamed masks: read one at a time, only the result held
+        if not lazy:
+            masks = np.asarray(masks, dtype=bool)
         self._check_size(masks.shape[2], masks.shape[1], "masks")
         if self.is_identity:
-            return masks
+            return np.asarray(masks) if lazy else masks
         w, h = self.work_size
         # INTER_NEAREST_EXACT samples at pixel centres (INTER_NEAREST is off by up to a
         # pixel); it exists in OpenCV >= 4.5.
@@ -216,8 +220,10 @@ class WorkingResolution:
         from tapkit.data.stream import is_lazy
 
         if self.is_identity:
-            if is_lazy(clip.frames):
-                return dataclasses.replace(clip, frames=np.asarray(clip.frames))
+            if is_lazy(clip.frames) or is_lazy(clip.masks):
+                return dataclasses.replace(
+                    clip, frames=np.asarray(clip.frames),
+                    masks=None if clip.masks is None else np.asarray(clip.masks))
             return clip
         return dataclasses.replace(
             clip,

@@ -31,6 +31,7 @@ __all__ = [
     "LazyFrames",
     "is_lazy",
     "open_frame_files",
+    "open_mask_files",
     "open_video",
     "probe_frames",
     "stream_wanted",
@@ -45,7 +46,8 @@ def is_lazy(frames: Any) -> bool:
 
 
 class LazyFrames:
-    """uint8 ``[T, H, W, 3]`` RGB frames decoded on access (see the module doc).
+    """uint8 ``[T, H, W, 3]`` RGB frames (or bool ``[T, H, W]`` masks) decoded on access
+    (see the module doc).
 
     Indexing: ``frames[t]`` (negative ``t`` too) is one frame ``[H, W, 3]``; a slice or a
     sequence of indices is a stacked array. Iteration decodes in order, which is the fast
@@ -53,16 +55,19 @@ class LazyFrames:
     override :meth:`__iter__`.
 
     Attributes:
-        shape: ``(T, H, W, 3)``.
+        shape: ``(T, H, W, 3)`` (``(T, H, W)`` for masks).
+        dtype: uint8 (bool for masks).
         source: the file or folder, for messages.
     """
 
-    dtype = np.dtype(np.uint8)
-    ndim = 4
-
-    def __init__(self, shape: tuple[int, int, int, int], source: str) -> None:
+    def __init__(self, shape: tuple[int, ...], source: str, dtype: Any = np.uint8) -> None:
         self.shape = tuple(int(s) for s in shape)
+        self.dtype = np.dtype(dtype)
         self.source = source
+
+    @property
+    def ndim(self) -> int:
+        return len(self.shape)
 
     def __len__(self) -> int:
         return self.shape[0]
@@ -70,14 +75,14 @@ class LazyFrames:
     @property
     def nbytes(self) -> int:
         """Bytes the frames would take decoded (what streaming does not hold)."""
-        return int(np.prod(self.shape))
+        return int(np.prod(self.shape)) * self.dtype.itemsize
 
     @property
     def size(self) -> int:
         return self.nbytes
 
     def __repr__(self) -> str:
-        t, h, w, _ = self.shape
+        t, h, w = self.shape[:3]
         return f"{type(self).__name__}({t} frames of {w}x{h} from {self.source})"
 
     def _read(self, index: int) -> np.ndarray:  # pragma: no cover - abstract
@@ -207,6 +212,40 @@ class _FolderFrames(LazyFrames):
             )
         frame.setflags(write=False)
         return frame
+
+
+class _FolderMasks(LazyFrames):
+    """Tool masks of a mask folder, bool ``[T, H, W]``, one file read per access."""
+
+    def __init__(self, files: Sequence[Path], source: str, threshold: float,
+                 size: tuple[int, int]) -> None:
+        super().__init__((len(files), size[1], size[0]), source, dtype=bool)
+        self.files = list(files)
+        self.threshold = threshold
+
+    def _read(self, index: int) -> np.ndarray:
+        from tapkit.data.masks import read_mask
+
+        path = self.files[index]
+        mask = read_mask(path, self.threshold)
+        if mask.shape != self.shape[1:]:
+            raise DataError(
+                f"mask {path} is {mask.shape[1]}x{mask.shape[0]}, but the frames are "
+                f"{self.shape[2]}x{self.shape[1]}",
+                hint="give masks at the size of the frames",
+            )
+        mask.setflags(write=False)
+        return mask
+
+
+def open_mask_files(files: Sequence[Path], source: Path | str, threshold: float,
+                    size: tuple[int, int]) -> LazyFrames:
+    """Mask files as lazy bool ``[T, H, W]`` masks at the frames' ``size`` ``(W, H)``; the
+    first is read now, so that a folder at the wrong size is named at once."""
+    masks = _FolderMasks(files, str(source), threshold, size)
+    if len(masks):
+        masks[0]
+    return masks
 
 
 def open_video(path: str | os.PathLike, max_frames: int | None = None, stride: int = 1,

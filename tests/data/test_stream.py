@@ -150,6 +150,35 @@ class TestWhenToStream:
         np.testing.assert_array_equal(work.frames, held)
 
 
+def test_a_mask_folder_streams_with_the_frames(tmp_path, video):
+    import cv2
+
+    folder = tmp_path / "masks"
+    folder.mkdir()
+    for t in range(23):
+        mask = np.zeros((64, 96), np.uint8)
+        mask[10:30, 5 + 2 * t: 25 + 2 * t] = 255
+        cv2.imwrite(str(folder / f"{t:03d}.png"), mask)
+    clips = {}
+    for stream in (True, False):
+        data = {"kind": "video", "path": str(video), "masks": str(folder), "stream": stream,
+                "resolution": [48, 32], "grid_step": 8}
+        clip = load_clip(data, cache_dir=tmp_path)
+        clips[stream] = (clip, WorkingResolution.for_clip(clip, [48, 32]).clip_to_work(clip))
+    (lazy, lazy_work), (held, held_work) = clips[True], clips[False]
+    assert is_lazy(lazy.masks) and lazy.masks.dtype == bool and lazy.masks.shape == (23, 64, 96)
+    assert not is_lazy(held.masks) and not is_lazy(lazy_work.masks)
+    np.testing.assert_array_equal(np.asarray(lazy.masks), held.masks)
+    np.testing.assert_array_equal(lazy_work.masks, held_work.masks)
+    np.testing.assert_array_equal(lazy.queries.group, held.queries.group)  # grid on the masks
+    assert (held.queries.group == 1).any()
+    # A mask of the wrong size is named when the folder is opened.
+    cv2.imwrite(str(folder / "000.png"), np.zeros((10, 10), np.uint8))
+    with pytest.raises(DataError, match=r"000.png is 10x10, but the frames are 96x64"):
+        load_clip({"kind": "video", "path": str(video), "masks": str(folder), "stream": True},
+                  cache_dir=tmp_path)
+
+
 def _tapkit(*args: str) -> subprocess.CompletedProcess:
     env = dict(os.environ, TAPKIT_DISABLE_PLUGIN_AUTOLOAD="1")
     return subprocess.run([sys.executable, "-m", "tapkit", *args], capture_output=True,
