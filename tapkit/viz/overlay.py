@@ -215,26 +215,47 @@ def marker_sizes(height: int, width: int) -> dict[str, int]:
     }
 
 
-def _fixed(xy: np.ndarray) -> tuple[int, int]:
-    return int(round(float(xy[0]) * _ONE)), int(round(float(xy[1]) * _ONE))
+def _fixed(xy: np.ndarray) -> list[tuple[int, int]]:
+    """float [N, 2] pixels -> OpenCV fixed-point ``(x, y)`` tuples, rounded half to even as
+    ``round`` does (non-finite rows give (0, 0); they are never drawn). One numpy pass, not
+    a Python ``round`` per coordinate: a dense grid's trails are ~10^4 segments a frame."""
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    fixed = np.rint(np.where(np.isfinite(xy), xy, 0.0) * _ONE).astype(np.int64)
+    return [tuple(p) for p in fixed.tolist()]
 
 
 def _blend_segments(
     canvas: np.ndarray,
-    starts: np.ndarray,
-    ends: np.ndarray,
-    colours: np.ndarray,
+    starts: list[tuple[int, int]],
+    ends: list[tuple[int, int]],
+    colours: list[tuple[int, int, int]],
     thickness: int,
     points: np.ndarray,
     opacity: float,
 ) -> None:
-    """Draw the segments ``starts[n]`` -> ``ends[n]`` ([N, 2] each) of ``points`` on a copy of
-    ``canvas`` and blend it back in place with ``opacity``."""
-    layer = canvas.copy()
+    """Draw the segments ``starts[n]`` -> ``ends[n]`` (fixed-point, :func:`_fixed`) of
+    ``points`` on a copy of ``canvas`` and blend it back in place with ``opacity``.
+
+    Only the segments' bounding box is copied and blended: outside it the layer equals the
+    canvas, and blending a pixel with itself gives it back exactly."""
+    if len(points) == 0:
+        return
+    xs = [starts[n][0] for n in points] + [ends[n][0] for n in points]
+    ys = [starts[n][1] for n in points] + [ends[n][1] for n in points]
+    pad = thickness + 2  # anti-aliased half-width and round caps
+    height, width = canvas.shape[:2]
+    x0, x1 = max(min(xs) // _ONE - pad, 0), min(max(xs) // _ONE + pad + 1, width)
+    y0, y1 = max(min(ys) // _ONE - pad, 0), min(max(ys) // _ONE + pad + 1, height)
+    if x1 <= x0 or y1 <= y0:
+        return
+    region = canvas[y0:y1, x0:x1]
+    layer = region.copy()
+    shift = (x0 * _ONE, y0 * _ONE)
     for n in points:
-        colour = tuple(int(c) for c in colours[n])
-        cv2.line(layer, _fixed(starts[n]), _fixed(ends[n]), colour, thickness, cv2.LINE_AA, _SHIFT)
-    cv2.addWeighted(layer, opacity, canvas, 1.0 - opacity, 0.0, dst=canvas)
+        a, b = starts[n], ends[n]
+        cv2.line(layer, (a[0] - shift[0], a[1] - shift[1]), (b[0] - shift[0], b[1] - shift[1]),
+                 colours[n], thickness, cv2.LINE_AA, _SHIFT)
+    cv2.addWeighted(layer, opacity, region, 1.0 - opacity, 0.0, dst=region)
 
 
 def _drawable(xy: np.ndarray, height: int, width: int, margin: float) -> np.ndarray:
@@ -305,6 +326,13 @@ def draw_tracks(
     xy = tracks.xy
     occluded = tracks.occluded
     canvas = np.ascontiguousarray(frame).copy()
+    paints = [tuple(c) for c in np.asarray(colours).astype(np.int64).tolist()]
+    fixed: dict[int, list[tuple[int, int]]] = {}  # frame -> fixed-point positions
+
+    def at(frame_index: int) -> list[tuple[int, int]]:
+        if frame_index not in fixed:
+            fixed[frame_index] = _fixed(xy[:, frame_index])
+        return fixed[frame_index]
 
     # Trails: one layer per age, blended oldest first, so a segment's opacity falls with age.
     trail = max(0, min(int(trail), t))
@@ -318,7 +346,7 @@ def draw_tracks(
         alpha = 0.85 * (1.0 - (age - 1) / trail)
         drawn = np.flatnonzero(ok)
         hidden = occluded[drawn, end]
-        segments = (xy[:, start], xy[:, end], colours, sizes["trail"])
+        segments = (at(start), at(end), paints, sizes["trail"])
         _blend_segments(canvas, *segments, drawn[~hidden], alpha)
         if hidden.any():  # segments ending at an occluded position: fainter
             _blend_segments(canvas, *segments, drawn[hidden], 0.35 * alpha)
@@ -327,15 +355,15 @@ def draw_tracks(
     here = _drawable(xy[:, t], height, width, margin)
     radius, cross, line, rim = sizes["radius"], sizes["cross"], sizes["line"], sizes["outline"]
     for n in np.flatnonzero(here & occluded[:, t]):
-        cx, cy = _fixed(xy[n, t])
-        colour = tuple(int(c) for c in colours[n])
+        cx, cy = at(t)[n]
+        colour = paints[n]
         arm = cross * _ONE
         for thickness, paint in ((line + 2 * rim, _OUTLINE), (line, colour)):
             cv2.line(canvas, (cx - arm, cy), (cx + arm, cy), paint, thickness, cv2.LINE_AA, _SHIFT)
             cv2.line(canvas, (cx, cy - arm), (cx, cy + arm), paint, thickness, cv2.LINE_AA, _SHIFT)
     for n in np.flatnonzero(here & ~occluded[:, t]):
-        centre = _fixed(xy[n, t])
-        colour = tuple(int(c) for c in colours[n])
+        centre = at(t)[n]
+        colour = paints[n]
         cv2.circle(canvas, centre, (radius + rim) * _ONE, _OUTLINE, -1, cv2.LINE_AA, _SHIFT)
         cv2.circle(canvas, centre, radius * _ONE, colour, -1, cv2.LINE_AA, _SHIFT)
     return canvas

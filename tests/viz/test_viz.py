@@ -327,3 +327,52 @@ class TestPlots:
 def test_viz_does_not_import_torch():
     code = "import sys, tapkit.viz; sys.exit(1 if 'torch' in sys.modules else 0)"
     assert subprocess.run([sys.executable, "-c", code]).returncode == 0
+
+
+def test_trails_blended_in_their_bounding_box_match_a_full_frame_blend():
+    """draw_tracks blends each trail layer only over its segments' bounding box; outside it
+    the layer is the canvas, so the pixels are those of blending whole frames (drawn here the
+    plain way: every segment on a full copy, Python rounding of each coordinate)."""
+    from tapkit.viz.overlay import _ONE, _SHIFT, draw_tracks, track_colours
+
+    rng = np.random.default_rng(3)
+    height, width, steps, points = 90, 120, 8, 40
+    frame = rng.integers(0, 256, (height, width, 3), dtype=np.uint8)
+    xy = np.cumsum(rng.normal(0, 3, (points, steps, 2)), axis=1) + rng.uniform(
+        [0, 0], [width, height], (points, 1, 2))
+    xy[3, 4] = np.nan
+    xy[4, 2:5] = [-300.0, 500.0]  # far outside: never drawn
+    occluded = rng.random((points, steps)) < 0.3
+    tracks = Tracks(xy=xy.astype(np.float32), occluded=occluded)
+    colours = track_colours(rng.integers(0, 2, points))
+    t, trail = steps - 1, 5
+    drawn = draw_tracks(frame, tracks, t, colours, trail=trail)
+
+    sizes = marker_sizes(height, width)
+    margin = 4.0 * sizes["cross"]
+
+    def fixed(p):
+        return int(round(float(p[0]) * _ONE)), int(round(float(p[1]) * _ONE))
+
+    def drawable(p):
+        return bool(np.isfinite(p).all() and -margin < p[0] < width - 1 + margin
+                    and -margin < p[1] < height - 1 + margin)
+
+    expected = frame.copy()
+    for age in range(trail, 0, -1):
+        start, end = t - age, t - age + 1
+        alpha = 0.85 * (1.0 - (age - 1) / trail)
+        for hidden, opacity in ((False, alpha), (True, 0.35 * alpha)):
+            layer = expected.copy()
+            for n in range(points):
+                if (drawable(xy[n, start]) and drawable(xy[n, end])
+                        and bool(occluded[n, end]) == hidden):
+                    cv2.line(layer, fixed(xy[n, start].astype(np.float32)),
+                             fixed(xy[n, end].astype(np.float32)),
+                             tuple(int(c) for c in colours[n]), sizes["trail"], cv2.LINE_AA,
+                             _SHIFT)
+            cv2.addWeighted(layer, opacity, expected, 1.0 - opacity, 0.0, dst=expected)
+    # The markers go on top of the trails (trail=0 draws only them).
+    expected = draw_tracks(expected, tracks, t, colours, trail=0)
+    np.testing.assert_array_equal(drawn, expected)
+    assert (drawn != draw_tracks(frame, tracks, t, colours, trail=0)).any()  # trails drawn
