@@ -41,6 +41,10 @@ log = logging.getLogger(__name__)
 CODECS = ("auto", "h264", "mp4v")
 
 _H264_FOURCCS = ("avc1", "H264")
+#: libx264's speed preset for overlays. ``veryfast`` encodes 1080p several times faster than
+#: ``medium`` at the same ``-crf 18`` quality target (the file is a few per cent larger): the
+#: encoder, not the drawing, bounded a long HD clip's overlay.
+X264_PRESET = "veryfast"
 _FALLBACK_WARNED = False
 
 
@@ -263,7 +267,7 @@ def _write_ffmpeg(
         "-crf",
         "18",
         "-preset",
-        "medium",
+        X264_PRESET,
         "-movflags",
         "+faststart",
         "-f",
