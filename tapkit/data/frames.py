@@ -25,6 +25,7 @@ from tapkit.errors import DataError
 
 __all__ = [
     "FRAME_SUFFIXES",
+    "check_frame_files",
     "check_frame_numbering",
     "decode_image",
     "list_frame_files",
@@ -382,6 +383,17 @@ def read_frames(
     )
 
 
+def check_frame_files(files: Sequence[Path], source: Path | str, min_frames: int) -> None:
+    """Raise the :class:`DataError` for fewer than ``min_frames`` frame files after
+    selection, naming ``source``."""
+    if len(files) < min_frames:
+        raise DataError(
+            f"{source or 'the frame list'} gives {len(files)} frame(s) after selection; "
+            f"at least {min_frames} are needed to track points",
+            hint="check the folder, max_frames and stride",
+        )
+
+
 def read_frame_files(
     files: Sequence[Path], source: Path | str = "", min_frames: int = 2
 ) -> np.ndarray:
@@ -395,12 +407,7 @@ def read_frame_files(
     Returns:
         uint8 ``[T, H, W, 3]`` RGB.
     """
-    if len(files) < min_frames:
-        raise DataError(
-            f"{source or 'the frame list'} gives {len(files)} frame(s) after selection; "
-            f"at least {min_frames} are needed to track points",
-            hint="check the folder, max_frames and stride",
-        )
+    check_frame_files(files, source, min_frames)
     notes: set[str] = set()
     frames = stack_images(
         ((path, to_rgb8(decode_image(path, "frame"), path, notes)) for path in files),

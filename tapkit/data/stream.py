@@ -260,29 +260,13 @@ def open_video(path: str | os.PathLike, max_frames: int | None = None, stride: i
     """
     import cv2
 
-    from tapkit.data.frames import select_indices
-    from tapkit.data.video import DEFAULT_FPS, check_video_file
+    from tapkit.data.video import check_frame_count, container_fps, open_selected
 
-    path = check_video_file(path)
-    select_indices(1, max_frames, stride)
-    stride = int(stride or 1)
-    capture = cv2.VideoCapture(str(path))
+    path, stride, capture, fps = open_selected(path, max_frames, stride)
     try:
-        if not capture.isOpened():
-            raise DataError(
-                f"cannot open video file {path}: OpenCV has no decoder for it or it is damaged",
-                hint="re-encode it as H.264 mp4 (ffmpeg -i in -c:v libx264 out.mp4) or extract "
-                "its frames to a folder",
-            )
-        fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0)
         ok, first = capture.read()
-        if not ok:
-            raise DataError(
-                f"video file {path} opened but yielded no frame",
-                hint="the file may be empty or damaged; re-encode it or extract its frames",
-            )
-        raw, kept = 1, 1
-        while max_frames is None or kept < int(max_frames):
+        raw, kept = 1, int(ok)
+        while ok and (max_frames is None or kept < int(max_frames)):
             if not capture.grab():
                 break
             if raw % stride == 0:
@@ -290,17 +274,9 @@ def open_video(path: str | os.PathLike, max_frames: int | None = None, stride: i
             raw += 1
     finally:
         capture.release()
-    if kept < min_frames:
-        raise DataError(
-            f"video file {path} gives {kept} frame(s) after selection; at least "
-            f"{min_frames} are needed to track points",
-            hint="check max_frames and stride",
-        )
-    if not np.isfinite(fps) or fps <= 0:
-        logger.info("%s: no frame rate in the container; assuming %.1f fps", path, DEFAULT_FPS)
-        fps = DEFAULT_FPS
+    check_frame_count(path, kept, min_frames)
     rgb = cv2.cvtColor(first, cv2.COLOR_BGR2RGB)
-    return _VideoFrames(path, stride, kept, rgb), fps / stride
+    return _VideoFrames(path, stride, kept, rgb), container_fps(path, fps) / stride
 
 
 def open_frame_files(files: Sequence[Path], source: Path | str = "",
@@ -308,14 +284,9 @@ def open_frame_files(files: Sequence[Path], source: Path | str = "",
     """Image files as :class:`LazyFrames` (the checks of
     :func:`tapkit.data.frames.read_frame_files`; a frame of another size is an error when it
     is read)."""
-    from tapkit.data.frames import decode_image, to_rgb8
+    from tapkit.data.frames import check_frame_files, decode_image, to_rgb8
 
-    if len(files) < min_frames:
-        raise DataError(
-            f"{source or 'the frame list'} gives {len(files)} frame(s) after selection; "
-            f"at least {min_frames} are needed to track points",
-            hint="check the folder, max_frames and stride",
-        )
+    check_frame_files(files, source, min_frames)
     notes: set[str] = set()
     first = to_rgb8(decode_image(files[0], "frame"), files[0], notes)
     for note in sorted(notes):

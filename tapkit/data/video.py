@@ -16,8 +16,12 @@ from tapkit.errors import DataError
 __all__ = [
     "DEFAULT_FPS",
     "VIDEO_SUFFIXES",
+    "check_frame_count",
     "check_video_file",
     "check_video_path",
+    "container_fps",
+    "open_capture",
+    "open_selected",
     "read_frames_or_video",
     "read_video",
 ]
@@ -80,19 +84,8 @@ def read_video(
     """
     import cv2
 
-    path = check_video_file(path)
-    # Validates stride and max_frames with the same messages as frame folders.
-    select_indices(1, max_frames, stride)
-    stride = int(stride or 1)
-    capture = cv2.VideoCapture(str(path))
+    path, stride, capture, fps = open_selected(path, max_frames, stride)
     try:
-        if not capture.isOpened():
-            raise DataError(
-                f"cannot open video file {path}: OpenCV has no decoder for it or it is damaged",
-                hint="re-encode it as H.264 mp4 (ffmpeg -i in -c:v libx264 out.mp4) or extract "
-                "its frames to a folder",
-            )
-        fps = float(capture.get(cv2.CAP_PROP_FPS) or 0.0)
         frames = _FrameStack(_kept_count_hint(capture, max_frames, stride))
         index = 0
         while max_frames is None or len(frames) < int(max_frames):
@@ -115,21 +108,68 @@ def read_video(
             index += 1
     finally:
         capture.release()
-    if not frames:
+    check_frame_count(path, len(frames), min_frames)
+    return frames.array(), container_fps(path, fps) / stride
+
+
+def open_selected(path: str | os.PathLike, max_frames: int | None,
+                  stride: int) -> tuple[Path, int, Any, float]:
+    """Check a video file and its frame selection and open it: ``(path, stride, capture,
+    the container's frame rate or 0)``; the caller releases the capture.
+
+    Raises:
+        DataError: naming the file (missing, not openable) or the selection's bad value.
+    """
+    import cv2
+
+    path = check_video_file(path)
+    # Validates stride and max_frames with the same messages as frame folders.
+    select_indices(1, max_frames, stride)
+    capture = open_capture(path)
+    return path, int(stride or 1), capture, float(capture.get(cv2.CAP_PROP_FPS) or 0.0)
+
+
+def open_capture(path: Path) -> Any:
+    """An opened ``cv2.VideoCapture`` of ``path`` (the caller releases it).
+
+    Raises:
+        DataError: naming the file, if OpenCV cannot open it.
+    """
+    import cv2
+
+    capture = cv2.VideoCapture(str(path))
+    if not capture.isOpened():
+        capture.release()
+        raise DataError(
+            f"cannot open video file {path}: OpenCV has no decoder for it or it is damaged",
+            hint="re-encode it as H.264 mp4 (ffmpeg -i in -c:v libx264 out.mp4) or extract "
+            "its frames to a folder",
+        )
+    return capture
+
+
+def check_frame_count(path: Path, count: int, min_frames: int) -> None:
+    """Raise the :class:`DataError` naming ``path`` for a video that gave no frame or fewer
+    than ``min_frames`` after selection."""
+    if count == 0:
         raise DataError(
             f"video file {path} opened but yielded no frame",
             hint="the file may be empty or damaged; re-encode it or extract its frames",
         )
-    if len(frames) < min_frames:
+    if count < min_frames:
         raise DataError(
-            f"video file {path} gives {len(frames)} frame(s) after selection; at least "
+            f"video file {path} gives {count} frame(s) after selection; at least "
             f"{min_frames} are needed to track points",
             hint="check max_frames and stride",
         )
+
+
+def container_fps(path: Path, fps: float) -> float:
+    """The container's frame rate, or :data:`DEFAULT_FPS` (logged) when it gives none."""
     if not math.isfinite(fps) or fps <= 0:
         logger.info("%s: no frame rate in the container; assuming %.1f fps", path, DEFAULT_FPS)
-        fps = DEFAULT_FPS
-    return frames.array(), fps / stride
+        return DEFAULT_FPS
+    return fps
 
 
 def _kept_count_hint(capture: Any, max_frames: int | None, stride: int) -> int:
