@@ -104,6 +104,7 @@ def _load_video(cfg: dc.VideoDataConfig, cache_dir: Path) -> Clip:
     from tapkit.data.masks import read_masks
     from tapkit.data.queries import grid_queries, read_queries, validate_queries
     from tapkit.data.stream import is_lazy
+
     path = resolve_path(cfg.path)
     frames, fps = _video_frames(cfg, path)
     size = (frames.shape[2], frames.shape[1])
@@ -149,23 +150,26 @@ def _video_frames(cfg: dc.VideoDataConfig, path: Path) -> tuple[Any, float]:
     import numpy as np
 
     from tapkit.data.resolution import parse_work_size
-    from tapkit.data.stream import probe_frames, stream_wanted
+    from tapkit.data.stream import probe_frames, stream_setting, stream_wanted
     from tapkit.data.video import read_frames_or_video
+
+    setting = stream_setting(cfg.stream)
 
     def wanted(count: int, size: tuple[int, int]) -> bool:
         work = parse_work_size(cfg.resolution, size)
-        return stream_wanted(cfg.stream, count * size[0] * size[1] * 3, size, work,
+        return stream_wanted(setting, count * size[0] * size[1] * 3, size, work,
                              cfg.stream_above_mb)
 
     select = dict(max_frames=cfg.max_frames, stride=cfg.stride)
-    if cfg.stream == "auto":
+    if setting is False:
+        return read_frames_or_video(path, **select)
+    if setting == "auto":
         count, size = probe_frames(path, **select)
         if count is not None and not wanted(count, size):
             return read_frames_or_video(path, **select)
-    elif not stream_wanted(cfg.stream, 0, (1, 1), (1, 1), cfg.stream_above_mb):
-        return read_frames_or_video(path, **select)
     frames, fps = read_frames_or_video(path, **select, lazy=True)
     if not wanted(len(frames), (frames.shape[2], frames.shape[1])):
+        # auto with a container that gave no frame count: counted now, and small enough.
         return np.asarray(frames), fps
     logger.info("%s: %d frames of %dx%d streamed from disk (%.0f MB decoded, not held)", path,
                 len(frames), frames.shape[2], frames.shape[1], frames.nbytes / 2**20)

@@ -34,6 +34,7 @@ __all__ = [
     "open_mask_files",
     "open_video",
     "probe_frames",
+    "stream_setting",
     "stream_wanted",
 ]
 
@@ -79,7 +80,8 @@ class LazyFrames:
 
     @property
     def size(self) -> int:
-        return self.nbytes
+        """Elements, as ``ndarray.size``."""
+        return int(np.prod(self.shape))
 
     def __repr__(self) -> str:
         t, h, w = self.shape[:3]
@@ -331,6 +333,21 @@ def probe_frames(path: str | os.PathLike, max_frames: int | None = None,
     return (kept if max_frames is None else min(kept, int(max_frames))), size
 
 
+def stream_setting(value: Any) -> bool | str:
+    """``data.stream`` as True, False or ``"auto"`` (``"true"`` / ``"false"`` strings too).
+
+    Raises:
+        DataError: for a value that is none of those.
+    """
+    if isinstance(value, str) and value.lower() in ("true", "false", "auto"):
+        value = value.lower()
+        return value if value == "auto" else value == "true"
+    if value is True or value is False:
+        return value
+    raise DataError(f"data.stream must be auto, true or false, got {value!r}",
+                    hint="data.stream=auto streams long clips read at a smaller size")
+
+
 def stream_wanted(setting: Any, input_bytes: int, input_size: tuple[int, int],
                   work_size: tuple[int, int], above_mb: float) -> bool:
     """Whether to stream a clip's frames (``data.stream``).
@@ -349,12 +366,8 @@ def stream_wanted(setting: Any, input_bytes: int, input_size: tuple[int, int],
     Raises:
         DataError: for a value that is none of those.
     """
-    if isinstance(setting, str) and setting.lower() in ("true", "false"):
-        setting = setting.lower() == "true"
-    if setting is True or setting is False:
-        return bool(setting)
+    setting = stream_setting(setting)
     if setting != "auto":
-        raise DataError(f"data.stream must be auto, true or false, got {setting!r}",
-                        hint="data.stream=auto streams long clips read at a smaller size")
+        return bool(setting)
     smaller = work_size[0] * work_size[1] < input_size[0] * input_size[1]
     return smaller and input_bytes > float(above_mb) * 2**20

@@ -124,7 +124,7 @@ class TestWhenToStream:
         with pytest.raises(DataError, match="data.stream must be auto, true or false"):
             stream_wanted("sometimes", big, (1920, 1080), (480, 270), mb)
 
-    def test_probe_counts_without_decoding_the_clip(self, video, folder):
+    def test_probe_counts_the_kept_frames_and_their_size(self, video, folder):
         assert probe_frames(folder, stride=2) == (5, (90, 50))
         count, size = probe_frames(video, max_frames=6, stride=2)
         assert size == (96, 64) and count == 6
